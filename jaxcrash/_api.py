@@ -1,0 +1,141 @@
+"""Public entry points: `simulate` (time histories) and `peaks` (peak metrics).
+
+Both take one scenario or a batch: `speed`, `voltage` and any model parameter may be a scalar or
+an array with a leading `(N,)` axis; the batch is integrated as one vmapped, jitted solve.
+Speeds are in m/s, voltages in V, times in s.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._inputs import prepare
+from ._metrics import STATUS_MESSAGES, STATUS_OK, Peaks, mask_failed, peaks_from_tracking
+from ._models import AbstractCrashModel
+from ._solve import DEFAULT_SETTINGS, SolverSettings, solve_peaks, solve_trajectory
+from ._trajectory import Trajectory, trajectory_from_states
+
+
+class SimulationError(RuntimeError):
+    """A solve failed (step limit, solver failure or non-finite state)."""
+
+
+def _over_lanes(fn, shape):
+    """`fn(model, speed, voltage, shared...)` mapped over a batch of shape () or (N,)."""
+    if not shape:
+        return fn
+    return eqx.filter_vmap(fn, in_axes=(eqx.if_array(0), 0, 0) + (None,) * 3)
+
+
+@eqx.filter_jit
+def _peaks_jit(model, speed, voltage, t_end, settings, preenergised, shape):
+    def lane(model, speed, voltage, t_end, settings, preenergised):
+        tracked, y_end, status, stats = solve_peaks(
+            model, speed, voltage, t_end, settings, preenergised
+        )
+        return peaks_from_tracking(model, tracked, y_end, status), stats
+
+    return _over_lanes(lane, shape)(model, speed, voltage, t_end, settings, preenergised)
+
+
+@eqx.filter_jit
+def _trajectory_jit(model, speed, voltage, ts, settings, preenergised, shape):
+    def lane(model, speed, voltage, ts, settings, preenergised):
+        states, status, stats = solve_trajectory(model, speed, voltage, ts, settings, preenergised)
+        traj = trajectory_from_states(model, ts, states, voltage, status)
+        return mask_failed(traj, status), stats
+
+    return _over_lanes(lane, shape)(model, speed, voltage, ts, settings, preenergised)
+
+
+def _report_failures(status, raise_on_failure):
+    if isinstance(status, jax.core.Tracer):
+        return
+    status = np.asarray(status)
+    failed = status != STATUS_OK
+    if not failed.any():
+        return
+    first = int(status[failed].flat[0])
+    reason = STATUS_MESSAGES.get(first, f"status {first}")
+    if raise_on_failure is None:
+        raise_on_failure = status.ndim == 0
+    if raise_on_failure:
+        where = "" if status.ndim == 0 else f" in {int(failed.sum())} of {status.size} lanes"
+        raise SimulationError(f"simulation failed{where}: {reason}")
+    warnings.warn(
+        f"{int(failed.sum())} of {status.size} lanes failed (first: {reason}); their results are "
+        "NaN and flagged in .status",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
+def peaks(
+    model: AbstractCrashModel,
+    speed,
+    voltage=0.0,
+    *,
+    t_end=0.3,
+    preenergised: bool = False,
+    settings: SolverSettings = DEFAULT_SETTINGS,
+    raise_on_failure: bool | None = None,
+    return_stats: bool = False,
+) -> Peaks:
+    """Peak metrics of a crash into a rigid barrier.
+
+    **Arguments:**
+
+    - `model`: `BaseModel()` or `ProposedModel()`, possibly with batched parameters.
+    - `speed`: impact speed [m/s], scalar or (N,).
+    - `voltage`: applied MR voltage [V], scalar or (N,), within the model's valid range
+      (ignored by the base model).
+    - `t_end`: simulated duration [s] (default 0.3).
+    - `preenergised`: start the coil at the applied voltage (u(0) = V) instead of u(0) = 0.
+    - `settings`: solver and tolerances (default: see `SolverSettings`).
+    - `raise_on_failure`: raise `SimulationError` if a lane fails. Default: raise for a single
+      scenario; for a batch, warn, set the failed lanes to NaN and flag them in `.status`.
+    - `return_stats`: also return the solver statistics (steps taken per lane).
+
+    **Returns:** a `Peaks` module (fields with the batch shape as leading axes); with
+    `return_stats`, the tuple `(peaks, stats)`.
+
+    Maxima are located inside each solver step (cubic Hermite interpolation with exact time
+    derivatives), not picked from saved points. Invalid inputs raise `ValueError`.
+    """
+    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
+    result, stats = _peaks_jit(model, speed, voltage, t_end, settings, preenergised, shape)
+    _report_failures(result.status, raise_on_failure)
+    return (result, stats) if return_stats else result
+
+
+def simulate(
+    model: AbstractCrashModel,
+    speed,
+    voltage=0.0,
+    *,
+    t_end=0.3,
+    n_points: int = 601,
+    preenergised: bool = False,
+    settings: SolverSettings = DEFAULT_SETTINGS,
+    raise_on_failure: bool | None = None,
+    return_stats: bool = False,
+) -> Trajectory:
+    """Time histories of a crash on `n_points` equally spaced times over [0, t_end].
+
+    Arguments as for `peaks`; `n_points` (>= 2) sets the output grid (the solver chooses its own
+    steps; values between them come from its dense interpolation). Returns a `Trajectory`:
+    displacements, velocities and accelerations of the four masses, the MR internal variables,
+    the stage forces, the cumulative energy of every element and the energy-balance residual.
+    """
+    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 2:
+        raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
+    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
+    ts = jnp.linspace(0.0, t_end, int(n_points))
+    result, stats = _trajectory_jit(model, speed, voltage, ts, settings, preenergised, shape)
+    _report_failures(result.status, raise_on_failure)
+    return (result, stats) if return_stats else result

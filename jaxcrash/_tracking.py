@@ -1,0 +1,155 @@
+"""Running maxima of observables, located inside every accepted solver step.
+
+`PeakTracking` wraps any diffrax solver. After each accepted step [t0, t1] it fits the cubic
+Hermite polynomial through the observables and their exact time derivatives at both ends (the
+derivatives come from a Jacobian-vector product along the vector field) and keeps the largest
+value found so far and when it occurred. Because diffrax keeps a solver's state only across
+accepted steps, the maxima describe the accepted trajectory; memory is O(1) per lane, whatever
+the number of steps, so thousands of lanes can be tracked at once. The largest drift of an
+invariant (for the crash models: total energy) is tracked alongside.
+
+Read the result from `diffeqsolve(..., saveat=SaveAt(t1=True, solver_state=True))` with
+`tracked_result(solution)`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+
+class TrackedMaxima(eqx.Module):
+    """State of the running maxima.
+
+    - `previous`, `previous_rate`: observables q and dq/dt at the end of the last accepted step.
+    - `value`, `time`: largest q over [t0, t] and when it occurred [s].
+    - `invariant_start`: the invariant at t0; `invariant_drift`: largest |I(t) - I(t0)|.
+    """
+
+    previous: jax.Array
+    previous_rate: jax.Array
+    value: jax.Array
+    time: jax.Array
+    invariant_start: jax.Array
+    invariant_drift: jax.Array
+
+
+def _safe_divide(num, den):
+    ok = den != 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), jnp.inf)
+
+
+def hermite_maximum(t0, t1, p0, d0, p1, d1):
+    """Maximum over [t0, t1] of the cubic Hermite interpolant of values p and slopes d.
+
+    Elementwise over the trailing arrays. Returns (value, time). Candidates are both ends and
+    the real critical points inside the interval; gradients are finite everywhere.
+    """
+    h = t1 - t0
+    hd0, hd1 = h * d0, h * d1
+    # p(s) = p0 + s hd0 + s^2 c2 + s^3 c3 on s in [0, 1]; p'(s) = a s^2 + b s + c.
+    c2 = 3.0 * (p1 - p0) - 2.0 * hd0 - hd1
+    c3 = 2.0 * (p0 - p1) + hd0 + hd1
+    a, b, c = 3.0 * c3, 2.0 * c2, hd0
+    disc = b * b - 4.0 * a * c
+    root = jnp.sqrt(jnp.where(disc > 0, disc, 0.0))
+    q = -0.5 * (b + jnp.where(b >= 0, root, -root))
+    s_a = _safe_divide(q, a)
+    s_b = _safe_divide(c, q)
+    candidates = [jnp.zeros_like(p0), jnp.ones_like(p0)]
+    for s in (s_a, s_b):
+        inside = (disc >= 0) & (s > 0) & (s < 1)
+        candidates.append(jnp.where(inside, s, 0.0))
+    s = jnp.stack(candidates)
+    values = p0 + s * (hd0 + s * (c2 + s * c3))
+    best = jnp.argmax(values, axis=0)
+    value = jnp.take_along_axis(values, best[None], axis=0)[0]
+    time = t0 + h * jnp.take_along_axis(s, best[None], axis=0)[0]
+    return value, time
+
+
+class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
+    """Wrap `solver` so that the maxima of `observe(t, y, args)` (a 1-D array) over the accepted
+    trajectory, and the largest drift of `invariant(t, y, args)` (a scalar), are tracked.
+
+    **Arguments:**
+
+    - `solver`: the diffrax solver that makes the steps.
+    - `observe`: function `(t, y, args) -> array (Q,)`, smooth in `y`.
+    - `invariant`: function `(t, y, args) -> scalar`, expected constant along the solution.
+    """
+
+    solver: dfx.AbstractSolver
+    observe: Callable = eqx.field(static=True)
+    invariant: Callable = eqx.field(static=True)
+
+    @property
+    def term_structure(self):
+        return self.solver.term_structure
+
+    @property
+    def interpolation_cls(self):  # pyright: ignore
+        return self.solver.interpolation_cls
+
+    @property
+    def term_compatible_contr_kwargs(self):
+        return self.solver.term_compatible_contr_kwargs
+
+    def order(self, terms):
+        return self.solver.order(terms)
+
+    def strong_order(self, terms):
+        return self.solver.strong_order(terms)
+
+    def error_order(self, terms):
+        return self.solver.error_order(terms)
+
+    def _observe_with_rate(self, terms, t, y, args):
+        rate_of_y = self.solver.func(terms, t, y, args)
+        return jax.jvp(lambda yy: self.observe(t, yy, args), (y,), (rate_of_y,))
+
+    def init(self, terms, t0, t1, y0, args):
+        inner = self.solver.init(terms, t0, t1, y0, args)
+        q0, dq0 = self._observe_with_rate(terms, t0, y0, args)
+        start = self.invariant(t0, y0, args)
+        tracked = TrackedMaxima(
+            previous=q0,
+            previous_rate=dq0,
+            value=q0,
+            time=jnp.full_like(q0, t0),
+            invariant_start=start,
+            invariant_drift=jnp.zeros_like(start),
+        )
+        return inner, tracked
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        inner, tracked = solver_state
+        y1, y_error, dense_info, inner, result = self.solver.step(
+            terms, t0, t1, y0, args, inner, made_jump
+        )
+        q1, dq1 = self._observe_with_rate(terms, t1, y1, args)
+        value, time = hermite_maximum(t0, t1, tracked.previous, tracked.previous_rate, q1, dq1)
+        better = value > tracked.value
+        drift = jnp.abs(self.invariant(t1, y1, args) - tracked.invariant_start)
+        tracked = TrackedMaxima(
+            previous=q1,
+            previous_rate=dq1,
+            value=jnp.where(better, value, tracked.value),
+            time=jnp.where(better, time, tracked.time),
+            invariant_start=tracked.invariant_start,
+            invariant_drift=jnp.maximum(tracked.invariant_drift, drift),
+        )
+        return y1, y_error, dense_info, (inner, tracked), result
+
+    def func(self, terms, t0, y0, args):
+        return self.solver.func(terms, t0, y0, args)
+
+
+def tracked_result(solution: dfx.Solution) -> TrackedMaxima:
+    """The `TrackedMaxima` of a solve made with `PeakTracking` and `SaveAt(solver_state=True)`."""
+    _, tracked = solution.solver_state
+    return tracked
