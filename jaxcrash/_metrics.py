@@ -27,6 +27,9 @@ STATUS_MESSAGES = {
 }
 
 
+STAGE_ORDER = ("bumper", "mr", "spring", "piston")
+
+
 def observables(model: AbstractCrashModel, y, voltage) -> jax.Array:
     """The tracked observables of one state, as one 1-D array (layout in the module doc)."""
     forces = model.stage_forces(y, voltage)
@@ -89,7 +92,7 @@ class Peaks(eqx.Module):
             "displacement_time_s": plain(self.displacement_time_s),
             "deceleration_ms2": plain(self.deceleration_ms2),
             "deceleration_time_s": plain(self.deceleration_time_s),
-            "force_N": {k: plain(v) for k, v in self.force_N.items()},
+            "force_N": {k: plain(self.force_N[k]) for k in STAGE_ORDER if k in self.force_N},
         }
         if self.mr_energy_paper_J is not None:
             out["mr_energy_paper_J"] = plain(self.mr_energy_paper_J)

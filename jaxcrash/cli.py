@@ -1,0 +1,207 @@
+"""Command line interface: `jaxcrash simulate ...`.
+
+Bad input (a non-numeric or non-physical value, an unknown model or parameter) prints one line
+to stderr naming the value and what is allowed, and exits with code 2; a failed solve prints one
+line and exits with code 1. No traceback is shown for either.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+
+G = 9.80665  # standard gravity [m/s^2], for decelerations shown in g
+KMH = 1.0 / 3.6  # m/s per km/h
+
+_MODELS = ("base", "proposed")
+
+
+class UsageError(Exception):
+    """Bad command-line input: reported in one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit code 2, no usage dump
+        raise UsageError(message)
+
+
+def _parse_param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or "." not in name:
+        raise UsageError(f"--param {text!r} is invalid: expected group.name=value, e.g. absorber.c3=30000")
+    try:
+        number = float(value)
+    except ValueError:
+        raise UsageError(f"--param {name}={value!r} is invalid: the value must be a number") from None
+    return name.strip(), number
+
+
+def _parse_speed_kmh(text: str) -> float:
+    try:
+        speed = float(text)
+    except ValueError:
+        raise UsageError(f"--speed-kmh {text!r} is not a number: give the impact speed in km/h") from None
+    if not (math.isfinite(speed) and speed > 0):
+        raise UsageError(f"--speed-kmh {text} is invalid: must be a finite number > 0 (km/h)")
+    return speed
+
+
+def _number(flag: str, text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"{flag} {text!r} is not a number") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="jaxcrash",
+        description=(
+            "Simulate a vehicle frontal crash into a rigid barrier: the 4-DOF Dodge Neon base "
+            "model, or the same car with a four-stage absorber (bumper, MR absorber, spring, "
+            "piston-cylinder). Units: speeds in km/h at the command line (m/s in the Python "
+            "API), voltages in V, times in s, displacements in m, decelerations in m/s^2 "
+            "(also shown in g), forces in N, energies in J."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sim = sub.add_parser(
+        "simulate",
+        help="simulate one crash and print its peak responses",
+        description=(
+            "Simulate one crash and print peak displacement [m] and deceleration [m/s^2 and g] "
+            "of the four masses (M1 front structure, M2 engine, M3 body, M4 occupant cabin) "
+            "with their times [s], the peak stage forces of one absorber system [N], the MR "
+            "energies [J] and the energy-balance residual."
+        ),
+    )
+    sim.add_argument("--model", default="proposed", choices=_MODELS,
+                     help="base: the car alone; proposed: with the four-stage MR system (default)")
+    sim.add_argument("--speed-kmh", required=True, metavar="S",
+                     help="impact speed into the rigid barrier [km/h], > 0")
+    sim.add_argument("--voltage", default="0", metavar="V",
+                     help="applied MR voltage [V], within 0-2.5 V (ignored by the base model; default 0)")
+    sim.add_argument("--param", action="append", default=[], metavar="group.name=value",
+                     help="override a parameter in SI units, e.g. absorber.c3=30000 or "
+                          "vehicle.M4=95 (repeatable; groups: vehicle, mr, absorber)")
+    sim.add_argument("--t-end", default="0.3", metavar="T",
+                     help="simulated duration [s], > 0 (default 0.3)")
+    sim.add_argument("--preenergised", action="store_true",
+                     help="start the MR coil at the applied voltage (u(0) = V) instead of u(0) = 0")
+    sim.add_argument("--json", action="store_true",
+                     help="print the peak metrics as JSON (SI units, keys as in the model docs)")
+    sim.add_argument("--csv", metavar="FILE",
+                     help="write the time histories (SI units in the column names) to FILE")
+    sim.add_argument("--plot", metavar="FILE.png",
+                     help="draw displacement, velocity and deceleration of the four masses to FILE.png")
+    sim.add_argument("--n-points", default="601", metavar="N",
+                     help="number of equally spaced output times for --csv/--plot (default 601)")
+    return parser
+
+
+def _build_model(name: str, params: list[str]):
+    import jaxcrash
+
+    model = jaxcrash.BaseModel() if name == "base" else jaxcrash.ProposedModel()
+    changes = dict(_parse_param(p) for p in params)
+    return model.with_params(changes) if changes else model
+
+
+def _format_table(model, speed_kmh, voltage, t_end, peaks) -> str:
+    d = peaks.to_dict()
+    lines = [
+        f"jaxcrash: {model.name} model, impact at {speed_kmh:g} km/h ({speed_kmh * KMH:.4f} m/s)"
+        + (f", MR voltage {voltage:g} V" if model.name == "proposed" else "")
+        + f", t_end {t_end:g} s",
+        "",
+        f"{'mass':<6}{'peak x [m]':>12}{'at t [s]':>11}{'peak decel [m/s^2]':>20}{'[g]':>9}{'at t [s]':>11}",
+    ]
+    labels = ("M1 front", "M2 engine", "M3 body", "M4 cabin")
+    for i, label in enumerate(labels):
+        lines.append(
+            f"{label:<10}{d['displacement_m'][i]:>8.4f}{d['displacement_time_s'][i]:>11.4f}"
+            f"{d['deceleration_ms2'][i]:>20.2f}{d['deceleration_ms2'][i] / G:>9.2f}"
+            f"{d['deceleration_time_s'][i]:>11.5f}"
+        )
+    lines += ["", "peak stage force of one absorber system"]
+    for stage, force in d["force_N"].items():
+        lines.append(f"  {stage:<10}{force:>14.1f} N  ({force / 1000:.2f} kN)")
+    if "mr_energy_paper_J" in d:
+        lines += [
+            "",
+            f"MR energy, paper's definition (max of integral F_MR dx2): {d['mr_energy_paper_J']:.1f} J",
+            f"MR net work (integral F_MR d(x2 - x1)):                   {d['mr_work_J']:.4g} J",
+        ]
+    lines += ["", f"energy-balance residual: {d['energy_balance_residual']:.2e} of the initial kinetic energy"]
+    return "\n".join(lines)
+
+
+def _write_csv(path: str, trajectory) -> None:
+    columns = trajectory.columns()
+    names = list(columns)
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(names)
+        for row in zip(*(columns[n] for n in names)):
+            writer.writerow(f"{value + 0.0:.10g}" for value in row)
+
+
+def _simulate(args) -> int:
+    import jaxcrash
+
+    speed_kmh = _parse_speed_kmh(args.speed_kmh)
+    voltage = _number("--voltage", args.voltage)
+    t_end = _number("--t-end", args.t_end)
+    n_points = _number("--n-points", args.n_points)
+    if not (n_points.is_integer() and n_points >= 2):
+        raise UsageError(f"--n-points {args.n_points} is invalid: must be an integer >= 2")
+    model = _build_model(args.model, args.param)
+    speed = speed_kmh * KMH
+    options = dict(t_end=t_end, preenergised=args.preenergised)
+    peaks = jaxcrash.peaks(model, speed, voltage, **options)
+    if args.csv or args.plot:
+        trajectory = jaxcrash.simulate(model, speed, voltage, n_points=int(n_points), **options)
+        if args.csv:
+            _write_csv(args.csv, trajectory)
+        if args.plot:
+            from ._plot import plot_kinematics
+
+            plot_kinematics(trajectory, args.plot, title=f"{model.name} model, {speed_kmh:g} km/h")
+    if args.json:
+        print(json.dumps(peaks.to_dict(), indent=2))
+    else:
+        print(_format_table(model, speed_kmh, voltage, t_end, peaks))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        return _simulate(args)
+    except (UsageError, ValueError) as error:
+        print(f"jaxcrash: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"jaxcrash: error: cannot write {error.filename!r}: {error.strerror}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxcrash: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # a failed solve, reported without a traceback
+        from ._api import SimulationError
+
+        if isinstance(error, SimulationError):
+            print(f"jaxcrash: error: {error}", file=sys.stderr)
+            return 1
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+"""simulate/peaks: batching, jit, energy balance, gradients, failures and bad input."""
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcrash as jc
+
+KMH = 1 / 3.6
+
+
+def _close(a, b, rtol=1e-12):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=1e-12)
+
+
+def test_batch_equals_one_by_one():
+    model = jc.ProposedModel()
+    speeds = np.array([25.0, 56.0, 90.0]) * KMH
+    voltages = np.array([0.0, 1.2, 2.5])
+    batch = jc.peaks(model, speeds, voltages)
+    assert batch.displacement_m.shape == (3, 4) and batch.status.shape == (3,)
+    for i in range(3):
+        one = jc.peaks(model, speeds[i], voltages[i])
+        _close(jax.tree.map(lambda a: a[i], batch), one, rtol=1e-10)
+
+
+def test_batched_parameters_equal_one_by_one():
+    c3 = np.array([30_000.0, 75_000.0])
+    model = jc.ProposedModel().with_params({"absorber.c3": c3})
+    batch = jc.peaks(model, 56 * KMH, 2.5)
+    assert batch.deceleration_ms2.shape == (2, 4)
+    for i in range(2):
+        one = jc.peaks(jc.ProposedModel().with_params({"absorber.c3": c3[i]}), 56 * KMH, 2.5)
+        _close(jax.tree.map(lambda a: a[i], batch), one, rtol=1e-10)
+
+
+def test_simulate_batch_shapes_and_one_by_one():
+    model = jc.ProposedModel()
+    speeds = np.array([35.0, 85.0]) * KMH
+    batch = jc.simulate(model, speeds, 2.5, n_points=51)
+    assert batch.x.shape == (2, 51, 4) and batch.t.shape == (2, 51)
+    assert batch.force_N["mr"].shape == (2, 51)
+    one = jc.simulate(model, speeds[1], 2.5, n_points=51)
+    np.testing.assert_allclose(batch.x[1], one.x, rtol=1e-10, atol=1e-14)
+
+
+def test_mismatched_batch_shapes_raise():
+    with pytest.raises(ValueError, match="batch shapes"):
+        jc.peaks(jc.ProposedModel(), np.array([10.0, 20.0]), np.array([0.0, 1.0, 2.0]))
+
+
+def test_jit_and_no_jit_agree():
+    model = jc.BaseModel()
+    jitted = jax.jit(lambda s: jc.peaks(model, s, 0.0, t_end=0.002))(10.0)
+    with jax.disable_jit():
+        eager = jc.peaks(model, 10.0, 0.0, t_end=0.002)
+    _close(jitted, eager, rtol=1e-9)
+
+
+@pytest.mark.parametrize("model", [jc.BaseModel(), jc.ProposedModel()], ids=["base", "proposed"])
+def test_energy_balance(model):
+    speeds = np.array([20.0, 56.0, 100.0]) * KMH
+    p = jc.peaks(model, speeds, 2.5)
+    assert np.all(np.asarray(p.energy_balance_residual) < 1e-6)
+    traj = jc.simulate(model, speeds, 2.5, n_points=301)
+    assert np.all(np.asarray(traj.energy_balance_residual) < 1e-6)
+    ke0 = 0.5 * np.sum(np.asarray(model.masses())) * np.asarray(speeds) ** 2
+    np.testing.assert_allclose(traj.initial_kinetic_energy_J, ke0, rtol=1e-14)
+
+
+def test_peak_fields_and_to_dict_keys():
+    d = jc.peaks(jc.ProposedModel(), 35 * KMH, 2.5).to_dict()
+    assert list(d) == [
+        "displacement_m", "displacement_time_s", "deceleration_ms2", "deceleration_time_s",
+        "force_N", "mr_energy_paper_J", "mr_work_J", "energy_balance_residual", "status",
+    ]
+    assert list(d["force_N"]) == ["bumper", "mr", "spring", "piston"]
+    assert all(isinstance(x, float) for x in d["displacement_m"]) and len(d["displacement_m"]) == 4
+    assert isinstance(d["mr_energy_paper_J"], float) and d["status"] == 0
+    assert d["deceleration_time_s"][0] == 0.0  # M1's peak deceleration is at impact
+    base = jc.peaks(jc.BaseModel(), 35 * KMH).to_dict()
+    assert list(base["force_N"]) == ["bumper"] and "mr_energy_paper_J" not in base
+
+
+def test_preenergised_starts_the_coil_at_the_applied_voltage():
+    model = jc.ProposedModel()
+    cold = jc.simulate(model, 35 * KMH, 2.5, n_points=11)
+    warm = jc.simulate(model, 35 * KMH, 2.5, n_points=11, preenergised=True)
+    assert float(cold.u[0]) == 0.0 and float(warm.u[0]) == 2.5
+    np.testing.assert_allclose(warm.u, 2.5, rtol=1e-12)
+    # u(t) = V (1 - exp(-eta t)) has a closed form
+    np.testing.assert_allclose(cold.u, 2.5 * (1 - np.exp(-100.0 * cold.t)), rtol=1e-6, atol=1e-9)
+    assert float(jc.peaks(model, 35 * KMH, 2.5, preenergised=True).force_N["mr"]) != float(
+        jc.peaks(model, 35 * KMH, 2.5).force_N["mr"]
+    )
+
+
+METRICS = {
+    "deceleration_M4": lambda p: p.deceleration_ms2[3],
+    "displacement_M4": lambda p: p.displacement_m[3],
+    "force_mr": lambda p: p.force_N["mr"],
+    "mr_energy_paper": lambda p: p.mr_energy_paper_J,
+}
+
+
+def test_gradients_match_finite_differences():
+    """Reverse-mode gradients of hard peaks (the derivative at the located maximum) against
+    central finite differences of the simulator, for parameters of every group and the speed."""
+    model, speed = jc.ProposedModel(), 56 * KMH
+
+    def metrics(m, s):
+        p = jc.peaks(m, s, 2.5)
+        return jnp.stack([fn(p) for fn in METRICS.values()])
+
+    grad_model, grad_speed = eqx.filter_jacrev(lambda ms: metrics(*ms))((model, jnp.asarray(speed)))
+    cases = [("absorber.c3", 75_000.0), ("vehicle.M4", 80.0), ("mr.c1b", 7_482_900.0), ("speed", speed)]
+    for name, value in cases:
+        h = value * 1e-5
+        if name == "speed":
+            plus, minus = metrics(model, value + h), metrics(model, value - h)
+            ad = grad_speed
+        else:
+            plus = metrics(model.with_params({name: value + h}), speed)
+            minus = metrics(model.with_params({name: value - h}), speed)
+            group, field = name.split(".")
+            ad = getattr(getattr(grad_model, group), field)
+        fd = (plus - minus) / (2 * h)
+        for i, metric in enumerate(METRICS):
+            assert abs(float(ad[i]) - float(fd[i])) <= 2e-4 * abs(float(fd[i])), (
+                metric, name, float(ad[i]), float(fd[i]))
+
+
+def test_failing_lane_is_flagged_and_the_rest_survive():
+    k1b = jnp.array([1_141_520.38, 1e13, 1_141_520.38])  # lane 1 is absurdly stiff
+    model = jc.ProposedModel().with_params({"vehicle.k1b": k1b})
+    settings = jc.SolverSettings(max_steps=5000)
+    with pytest.warns(RuntimeWarning, match="1 of 3 lanes failed"):
+        p = jc.peaks(model, 35 * KMH, 2.5, settings=settings)
+    assert p.status.tolist() == [0, 1, 0]
+    assert np.all(np.isnan(p.displacement_m[1])) and np.all(np.isfinite(p.displacement_m[0]))
+    good = jc.peaks(jc.ProposedModel(), 35 * KMH, 2.5, settings=settings)
+    np.testing.assert_allclose(p.displacement_m[2], good.displacement_m, rtol=1e-12)
+    with pytest.raises(jc.SimulationError, match="1 of 3 lanes"):
+        jc.peaks(model, 35 * KMH, 2.5, settings=settings, raise_on_failure=True)
+
+
+def test_single_failure_raises():
+    with pytest.raises(jc.SimulationError, match="step limit"):
+        jc.peaks(jc.ProposedModel(), 35 * KMH, 2.5, settings=jc.SolverSettings(max_steps=50))
+    with pytest.raises(jc.SimulationError, match="step limit"):
+        jc.simulate(jc.BaseModel(), 35 * KMH, settings=jc.SolverSettings(max_steps=50))
+
+
+def test_non_finite_solution_is_never_silent():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(jc.SimulationError):
+            jc.peaks(jc.BaseModel(), 1e200, 0.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(speed=0.0), "speed 0.0 m/s is invalid"),
+        (dict(speed=-3.0), "speed -3.0 m/s is invalid"),
+        (dict(speed=float("nan")), "speed nan m/s is invalid"),
+        (dict(speed="fast"), "speed 'fast' is not a number"),
+        (dict(speed=np.array([10.0, -1.0])), "speed -1.0 m/s is invalid"),
+        (dict(voltage=3.0), r"voltage 3.0 V is invalid: must be within 0-2.5 V"),
+        (dict(voltage=-0.1), r"voltage -0.1 V is invalid"),
+        (dict(voltage=float("nan")), r"voltage nan V is invalid"),
+        (dict(t_end=0.0), "t_end 0.0 s is invalid"),
+        (dict(t_end=-1.0), "t_end -1.0 s is invalid"),
+        (dict(t_end="x"), "t_end 'x' is not a number"),
+    ],
+)
+def test_bad_inputs_raise_value_error(kwargs, match):
+    args = dict(speed=10.0, voltage=1.0, t_end=0.3) | kwargs
+    for fn in (jc.peaks, jc.simulate):
+        with pytest.raises(ValueError, match=match):
+            fn(jc.ProposedModel(), args["speed"], args["voltage"], t_end=args["t_end"])
+
+
+def test_bad_model_and_n_points():
+    with pytest.raises(ValueError, match="model"):
+        jc.peaks("proposed", 10.0, 1.0)
+    with pytest.raises(ValueError, match="n_points"):
+        jc.simulate(jc.BaseModel(), 10.0, n_points=1)
+
+
+def test_base_model_ignores_voltage():
+    a = jc.peaks(jc.BaseModel(), 10.0, 0.0)
+    b = jc.peaks(jc.BaseModel(), 10.0, 7.0)
+    _close(a, b)
