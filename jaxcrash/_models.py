@@ -160,6 +160,28 @@ class AbstractCrashModel(eqx.Module):
     def _dissipated(self, y) -> dict[str, jax.Array]:
         return dict(zip(self.dissipation_names, y[self.n_dynamic :]))
 
+    def _vehicle_damper_power(self, y) -> tuple[jax.Array, ...]:
+        """Power dissipated by the vehicle's own dampers c, c1b, c2b, c3b [W]."""
+        p = self.vehicle
+        v1, v2, v3, v4 = y[4:8]
+        return (
+            p.c * v1**2,
+            p.c1b * (v1 - v2) ** 2,
+            p.c2b * (v2 - v3) ** 2,
+            p.c3b * (v3 - v4) ** 2,
+        )
+
+    def _vehicle_spring_energy(self, y) -> dict[str, jax.Array]:
+        """Elastic energy of the vehicle's own springs k, k1b, k2b, k3b [J]."""
+        p = self.vehicle
+        x1, x2, x3, x4 = y[:4]
+        return {
+            "bumper.k": 0.5 * p.k * x1**2,
+            "vehicle.k1b": 0.5 * p.k1b * (x1 - x2) ** 2,
+            "vehicle.k2b": 0.5 * p.k2b * (x2 - x3) ** 2,
+            "vehicle.k3b": 0.5 * p.k3b * (x3 - x4) ** 2,
+        }
+
 
 class BaseModel(AbstractCrashModel):
     """The base Dodge Neon: four masses in a chain of spring-dampers, hitting a rigid barrier
@@ -185,12 +207,7 @@ class BaseModel(AbstractCrashModel):
         a2 = -(p.c1b * (v2 - v1) + p.c2b * (v2 - v3) + p.k1b * (x2 - x1) + p.k2b * (x2 - x3)) / p.M2
         a3 = -(p.c2b * (v3 - v2) + p.c3b * (v3 - v4) + p.k2b * (x3 - x2) + p.k3b * (x3 - x4)) / p.M3
         a4 = -(p.c3b * (v4 - v3) + p.k3b * (x4 - x3)) / p.M4
-        power = (
-            p.c * v1**2,
-            p.c1b * (v1 - v2) ** 2,
-            p.c2b * (v2 - v3) ** 2,
-            p.c3b * (v3 - v4) ** 2,
-        )
+        power = self._vehicle_damper_power(y)
         return jnp.stack([v1, v2, v3, v4, a1, a2, a3, a4, *power])
 
     def stage_forces(self, y, voltage):
@@ -198,15 +215,7 @@ class BaseModel(AbstractCrashModel):
         return {"bumper": 0.5 * (p.c * y[4] + p.k * y[0])}
 
     def element_energies(self, y):
-        p = self.vehicle
-        x1, x2, x3, x4 = y[:4]
-        return {
-            **self._dissipated(y),
-            "bumper.k": 0.5 * p.k * x1**2,
-            "vehicle.k1b": 0.5 * p.k1b * (x1 - x2) ** 2,
-            "vehicle.k2b": 0.5 * p.k2b * (x2 - x3) ** 2,
-            "vehicle.k3b": 0.5 * p.k3b * (x3 - x4) ** 2,
-        }
+        return {**self._dissipated(y), **self._vehicle_spring_energy(y)}
 
 
 class ProposedModel(AbstractCrashModel):
@@ -289,10 +298,7 @@ class ProposedModel(AbstractCrashModel):
         a3 = -(c34 * (v3 - v4) + p.c2b * (v3 - v2) + k23 * (x3 - x2) + k34 * (x3 - x4)) / p.M3
         a4 = -(c34 * (v4 - v3) + k34 * (x4 - x3)) / p.M4
         power = (
-            p.c * v1**2,
-            p.c1b * (v1 - v2) ** 2,
-            p.c2b * (v2 - v3) ** 2,
-            p.c3b * (v3 - v4) ** 2,
+            *self._vehicle_damper_power(y),
             2.0 * c0 * w0**2,
             2.0 * c1 * w1**2,
             2.0 * alpha * z * w0,
@@ -312,16 +318,13 @@ class ProposedModel(AbstractCrashModel):
         }
 
     def element_energies(self, y):
-        p, m, s = self.vehicle, self.mr, self.absorber
+        m, s = self.mr, self.absorber
         x1, x2, x3, x4 = y[:4]
         energies = self._dissipated(y)
         del energies["mr.paper"]
         return {
             **energies,
-            "bumper.k": 0.5 * p.k * x1**2,
-            "vehicle.k1b": 0.5 * p.k1b * (x1 - x2) ** 2,
-            "vehicle.k2b": 0.5 * p.k2b * (x2 - x3) ** 2,
-            "vehicle.k3b": 0.5 * p.k3b * (x3 - x4) ** 2,
+            **self._vehicle_spring_energy(y),
             "mr.k0": m.k0 * (x2 - y[8]) ** 2,
             "mr.k1": m.k1 * ((x2 - x1 - m.x0) ** 2 - m.x0**2),
             "spring.k2": s.k2 * (x3 - x2) ** 2,

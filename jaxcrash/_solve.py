@@ -17,6 +17,8 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import optimistix as optx
+from diffrax._root_finder import use_stepsize_tol  # private in diffrax 0.7; pinned <0.8
 
 from ._metrics import (
     STATUS_MAX_STEPS,
@@ -53,6 +55,21 @@ class SolverSettings(eqx.Module):
         return dfx.PIDController(
             rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff
         )
+
+    def resolved_solver(self) -> dfx.AbstractSolver:
+        """The solver, with an implicit solver's Newton tolerances set to the step-size
+        controller's (what diffrax does itself for an unwrapped solver)."""
+        solver = self.solver
+        if isinstance(solver, dfx.AbstractImplicitSolver):
+            finder = solver.root_finder
+            tols = {"rtol": self.rtol, "atol": self.atol, "norm": optx.rms_norm}
+            unset = [k for k in tols if getattr(finder, k) is use_stepsize_tol]
+            solver = eqx.tree_at(
+                lambda s: [getattr(s.root_finder, k) for k in unset],
+                solver,
+                [tols[k] for k in unset],
+            )
+        return solver
 
 
 DEFAULT_SETTINGS = SolverSettings()
@@ -107,7 +124,7 @@ def solve_peaks(
     model, speed, voltage, t_end, settings: SolverSettings, preenergised: bool
 ) -> tuple[TrackedMaxima, jax.Array, jax.Array, dict]:
     """One lane: (tracked maxima, final state, status, solver statistics)."""
-    solver = PeakTracking(settings.solver, observe=_observe, invariant=_energy)
+    solver = PeakTracking(settings.resolved_solver(), observe=_observe, invariant=_energy)
     saveat = dfx.SaveAt(t1=True, solver_state=True)
     solution = _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preenergised)
     tracked = tracked_result(solution)

@@ -99,6 +99,12 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     def term_compatible_contr_kwargs(self):
         return self.solver.term_compatible_contr_kwargs
 
+    @property
+    def root_finder(self):
+        """The wrapped implicit solver's root finder (diffrax reads it; set its tolerances
+        explicitly before wrapping, see `jaxcrash.SolverSettings`)."""
+        return self.solver.root_finder
+
     def order(self, terms):
         return self.solver.order(terms)
 
