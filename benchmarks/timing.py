@@ -11,7 +11,6 @@ benchmarks/TIMING.md.
 from __future__ import annotations
 
 import os
-import platform
 import sys
 import time
 
@@ -21,9 +20,11 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+sys.path.insert(0, HERE)
 
 import jaxcrash as jc  # noqa: E402
 import reference  # noqa: E402
+from convergence import cpu_name  # noqa: E402
 
 
 def timed(fn, repeats=3):
@@ -36,17 +37,6 @@ def timed(fn, repeats=3):
         jax.block_until_ready(fn())
         best = min(best, time.perf_counter() - start)
     return first, best
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main():

@@ -197,3 +197,13 @@ def test_base_model_ignores_voltage():
     a = jc.peaks(jc.BaseModel(), 10.0, 0.0)
     b = jc.peaks(jc.BaseModel(), 10.0, 7.0)
     _close(a, b)
+
+
+def test_an_implicit_solver_can_be_selected():
+    import diffrax as dfx
+
+    settings = jc.SolverSettings(solver=dfx.Kvaerno5(), rtol=1e-7, atol=1e-9)
+    implicit = jc.peaks(jc.BaseModel(), 35 * KMH, t_end=0.05, settings=settings)
+    default = jc.peaks(jc.BaseModel(), 35 * KMH, t_end=0.05)
+    np.testing.assert_allclose(implicit.displacement_m, default.displacement_m, rtol=1e-5)
+    np.testing.assert_allclose(implicit.deceleration_ms2, default.deceleration_ms2, rtol=1e-4)
