@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._models import AbstractCrashModel
+from ._params import first_bad
 
 
 def as_float_array(name: str, value) -> np.ndarray:
@@ -33,16 +34,12 @@ def as_float_array(name: str, value) -> np.ndarray:
     return array
 
 
-def _first_bad(array: np.ndarray, bad: np.ndarray) -> float:
-    return float(array[bad].flat[0]) if array.ndim else float(array)
-
-
 def check_speed(speed) -> np.ndarray:
     """Impact speed [m/s]: finite and > 0."""
     array = as_float_array("speed", speed)
     bad = ~(np.isfinite(array) & (array > 0))
     if np.any(bad):
-        raise ValueError(f"speed {_first_bad(array, bad)!r} m/s is invalid: must be finite and > 0")
+        raise ValueError(f"speed {first_bad(array, bad)!r} m/s is invalid: must be finite and > 0")
     return array
 
 
@@ -57,7 +54,7 @@ def check_voltage(voltage, voltage_range: tuple[float, float] | None) -> np.ndar
     else:
         allowed = "must be finite"
     if np.any(bad):
-        raise ValueError(f"voltage {_first_bad(array, bad)!r} V is invalid: {allowed}")
+        raise ValueError(f"voltage {first_bad(array, bad)!r} V is invalid: {allowed}")
     return array
 
 

@@ -36,6 +36,11 @@ def _as_float_array(value) -> jax.Array:
         raise ValueError(f"parameter value {value!r} is not a number") from None
 
 
+def first_bad(array: np.ndarray, bad: np.ndarray) -> float:
+    """The first offending value of `array` where the mask `bad` is set, as a float."""
+    return float(array[bad].flat[0]) if array.ndim else float(array)
+
+
 def _param(unit: str, description: str):
     """A physical parameter: float array leaf, unit and description kept as field metadata."""
     return eqx.field(converter=_as_float_array, metadata={"unit": unit, "description": description})
@@ -62,9 +67,9 @@ class AbstractParams(eqx.Module):
             array = np.asarray(value, dtype=float)
             bad = ~ok(array)
             if np.any(bad):
-                shown = float(array[bad].flat[0]) if array.ndim else float(array)
                 raise ValueError(
-                    f"invalid parameter {self.group}.{name} = {shown!r}: must be {allowed}"
+                    f"invalid parameter {self.group}.{name} = {first_bad(array, bad)!r}: "
+                    f"must be {allowed}"
                 )
         self._check_relations()
 
