@@ -24,7 +24,7 @@ sys.path.insert(0, HERE)
 
 import jaxcrash as jc  # noqa: E402
 import reference  # noqa: E402
-from convergence import cpu_name  # noqa: E402
+from convergence import cpu_name, peak_vector  # noqa: E402
 
 
 def timed(fn, repeats=3):
@@ -53,13 +53,9 @@ def main():
 
     worst = 0.0
     for i in range(20):
-        ref = reference.solve_reference("proposed", speeds[i], volts[i])
-        ours = jax.tree.map(lambda a: a[i], result).to_dict()
-        for key in ("displacement_m", "deceleration_ms2"):
-            worst = max(worst, float(np.max(np.abs(np.subtract(ours[key], ref[key]) / np.asarray(ref[key])))))
-        for stage, value in ref["force_N"].items():
-            worst = max(worst, abs(ours["force_N"][stage] - value) / abs(value))
-        worst = max(worst, abs(ours["mr_energy_paper_J"] - ref["mr_energy_paper_J"]) / ref["mr_energy_paper_J"])
+        ref = peak_vector(reference.solve_reference("proposed", speeds[i], volts[i]))
+        ours = peak_vector(jax.tree.map(lambda a: a[i], result).to_dict())
+        worst = max(worst, float(np.max(np.abs(ours - ref) / np.abs(ref))))
     residual = float(np.max(np.asarray(result.energy_balance_residual)))
 
     lines = [

@@ -27,7 +27,7 @@ STATUS_MESSAGES = {
 }
 
 
-STAGE_ORDER = ("bumper", "mr", "spring", "piston")
+STAGE_ORDER = ProposedModel.stage_names  # every stage; the base model has the first only
 
 
 def observables(model: AbstractCrashModel, y, voltage) -> jax.Array:
@@ -75,11 +75,6 @@ class Peaks(eqx.Module):
     @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(self.status.shape)
-
-    @property
-    def ok(self) -> jax.Array:
-        """True where the lane's solve succeeded."""
-        return self.status == STATUS_OK
 
     def to_dict(self) -> dict:
         """Plain Python floats and lists under the spec's names (None fields are left out)."""

@@ -261,29 +261,29 @@ class ProposedModel(AbstractCrashModel):
     def _mr_internals(self, y):
         """Internal rates of one MR absorber in the cancellation-free form of the spec.
 
-        Returns (w1, w0, alpha, c0, c1) with w1 = dy/dt - v1 and w0 = v2 - dy/dt [m/s].
+        Returns (w1, w0, alpha, c0, c1, f_mr) with w1 = dy/dt - v1 and w0 = v2 - dy/dt [m/s]
+        and f_mr the force of ONE absorber [N] (eq. 8): c1 (dy/dt - v1) + k1 (x2 - x1 - x0).
         c1 is ~70 c0, so dy/dt - v1 is never formed as a difference of nearly equal numbers.
         """
         m = self.mr
-        x2, v1, v2, yy, z, u = y[1], y[4], y[5], y[8], y[9], y[10]
+        x1, x2, v1, v2, yy, z, u = y[0], y[1], y[4], y[5], y[8], y[9], y[10]
         alpha, c0, c1 = m.coefficients(u)
         total = c0 + c1
         spring0 = m.k0 * (x2 - yy)
         w1 = (alpha * z + c0 * (v2 - v1) + spring0) / total
         w0 = (c1 * (v2 - v1) - alpha * z - spring0) / total
-        return w1, w0, alpha, c0, c1
+        f_mr = c1 * w1 + m.k1 * (x2 - x1 - m.x0)
+        return w1, w0, alpha, c0, c1, f_mr
 
     def mr_force(self, y) -> jax.Array:
         """F_MR of ONE absorber [N] (eq. 8): c1 (dy/dt - v1) + k1 (x2 - x1 - x0)."""
-        w1, _, _, _, c1 = self._mr_internals(y)
-        return c1 * w1 + self.mr.k1 * (y[1] - y[0] - self.mr.x0)
+        return self._mr_internals(y)[-1]
 
     def vector_field(self, t, y, voltage):
         p, m, s = self.vehicle, self.mr, self.absorber
         x1, x2, x3, x4, v1, v2, v3, v4 = y[:8]
         z, u = y[9], y[10]
-        w1, w0, alpha, c0, c1 = self._mr_internals(y)
-        f_mr = c1 * w1 + m.k1 * (x2 - x1 - m.x0)
+        w1, w0, alpha, c0, c1, f_mr = self._mr_internals(y)
 
         zn1 = _abs_pow(z, m.n - 1.0)
         dz = -m.gamma * z * jnp.abs(w0) * zn1 - m.beta * w0 * zn1 * jnp.abs(z) + m.A * w0

@@ -86,15 +86,6 @@ class AbstractParams(eqx.Module):
         """`{name: unit}` for every parameter of the group."""
         return {f.name: f.metadata["unit"] for f in dataclasses.fields(cls) if "unit" in f.metadata}
 
-    @classmethod
-    def descriptions(cls) -> dict[str, str]:
-        """`{name: description}` for every parameter of the group."""
-        return {
-            f.name: f.metadata["description"]
-            for f in dataclasses.fields(cls)
-            if "unit" in f.metadata
-        }
-
     def replace(self, **changes) -> "AbstractParams":
         """A validated copy with some parameters changed (keys are field names of this group)."""
         unknown = sorted(set(changes) - set(self.names()))

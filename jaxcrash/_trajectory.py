@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._metrics import total_energy
 from ._models import AbstractCrashModel, ProposedModel
 
 
@@ -75,10 +76,13 @@ def trajectory_from_states(model: AbstractCrashModel, ts, states, voltage, statu
     """Build one lane's `Trajectory` from its states (T, state) at times `ts` (T,)."""
 
     def at(y):
-        energies = model.element_energies(y)
-        kinetic = model.kinetic_energy(y)
-        residual = kinetic + sum(energies.values())
-        return model.accelerations(y, voltage), model.stage_forces(y, voltage), energies, kinetic, residual
+        return (
+            model.accelerations(y, voltage),
+            model.stage_forces(y, voltage),
+            model.element_energies(y),
+            model.kinetic_energy(y),
+            total_energy(model, y),
+        )
 
     a, forces, energies, kinetic, total = jax.vmap(at)(states)
     internal = isinstance(model, ProposedModel)

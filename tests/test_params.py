@@ -28,6 +28,12 @@ def test_every_field_documents_its_unit():
     assert jc.MRParams.units()["c1b"] == "N s/(m V)"
 
 
+def test_model_units_are_namespaced():
+    units = jc.ProposedModel().param_units()
+    assert units["vehicle.c1b"] == "N s/m" and units["mr.c1b"] == "N s/(m V)"
+    assert set(units) == set(jc.ProposedModel().param_names())
+
+
 def test_names_are_namespaced():
     model = jc.ProposedModel()
     names = model.param_names()
