@@ -1,7 +1,8 @@
 """Public entry points: `simulate` (time histories) and `peaks` (peak metrics).
 
 Both take one scenario or a batch: `speed`, `voltage` and any model parameter may be a scalar or
-an array with a leading `(N,)` axis; the batch is integrated as one vmapped, jitted solve.
+an array with a leading `(N,)` axis; the batch goes through the batch engine
+(`jaxcrash._solve`) as ensemble solves of up to `settings.chunk_size` lanes.
 Speeds are in m/s, voltages in V, times in s.
 """
 
@@ -15,9 +16,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._inputs import prepare
-from ._metrics import STATUS_MESSAGES, STATUS_OK, Peaks, mask_failed, peaks_from_tracking
+from ._metrics import (
+    STATUS_MESSAGES,
+    STATUS_OK,
+    Peaks,
+    mask_failed,
+    peaks_from_tracking,
+)
 from ._models import AbstractCrashModel
-from ._solve import DEFAULT_SETTINGS, SolverSettings, solve_peaks, solve_trajectory
+from ._solve import (
+    DEFAULT_SETTINGS,
+    SolverSettings,
+    _model_axes,
+    chunk_peaks,
+    chunk_trajectory,
+    is_lane_leaf,
+    run_in_chunks,
+)
 from ._trajectory import Trajectory, trajectory_from_states
 
 
@@ -25,32 +40,46 @@ class SimulationError(RuntimeError):
     """A solve failed (step limit, solver failure or non-finite state)."""
 
 
-def _over_lanes(fn, shape):
-    """`fn(model, speed, voltage, shared...)` mapped over a batch of shape () or (N,)."""
-    if not shape:
-        return fn
-    return eqx.filter_vmap(fn, in_axes=(eqx.if_array(0), 0, 0) + (None,) * 3)
+def _peaks_chunk(lane_inputs, shared):
+    (lane_model, speed, voltage), (shared_model, t_end, settings, preenergised) = (
+        lane_inputs,
+        shared,
+    )
+    model = eqx.combine(lane_model, shared_model)
+    tracked, y_end, status, stats = chunk_peaks(
+        model, speed, voltage, t_end, settings, preenergised
+    )
+    assemble = jax.vmap(peaks_from_tracking, in_axes=(_model_axes(model), -1, -1, 0))
+    return assemble(model, tracked, y_end, status), stats
 
 
-@eqx.filter_jit
-def _peaks_jit(model, speed, voltage, t_end, settings, preenergised, shape):
-    def lane(model, speed, voltage, t_end, settings, preenergised):
-        tracked, y_end, status, stats = solve_peaks(
-            model, speed, voltage, t_end, settings, preenergised
-        )
-        return peaks_from_tracking(model, tracked, y_end, status), stats
+def _trajectory_chunk(lane_inputs, shared):
+    (lane_model, speed, voltage), (shared_model, ts, settings, preenergised) = (
+        lane_inputs,
+        shared,
+    )
+    model = eqx.combine(lane_model, shared_model)
+    states, status, stats = chunk_trajectory(model, speed, voltage, ts, settings, preenergised)
 
-    return _over_lanes(lane, shape)(model, speed, voltage, t_end, settings, preenergised)
-
-
-@eqx.filter_jit
-def _trajectory_jit(model, speed, voltage, ts, settings, preenergised, shape):
-    def lane(model, speed, voltage, ts, settings, preenergised):
-        states, status, stats = solve_trajectory(model, speed, voltage, ts, settings, preenergised)
+    def lane(model, states, voltage, status):
         traj = trajectory_from_states(model, ts, states, voltage, status)
-        return mask_failed(traj, status), stats
+        return mask_failed(traj, status)
 
-    return _over_lanes(lane, shape)(model, speed, voltage, ts, settings, preenergised)
+    assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
+    return assemble(model, states, voltage, status), stats
+
+
+def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
+    """Run a batch (or one scenario as a batch of one) through the engine."""
+    lanes = shape[0] if shape else 1
+    speed, voltage = jnp.reshape(speed, (lanes,)), jnp.reshape(voltage, (lanes,))
+    lane_model, shared_model = eqx.partition(model, is_lane_leaf)
+    lane_inputs = (lane_model, speed, voltage)
+    shared = (shared_model, extra, settings, preenergised)
+    result = run_in_chunks(chunk_fn, lane_inputs, shared, lanes, settings)
+    if not shape:
+        result = jax.tree.map(lambda leaf: leaf[0], result)
+    return result
 
 
 def _report_failures(status, raise_on_failure):
@@ -108,7 +137,7 @@ def peaks(
     derivatives), not picked from saved points. Invalid inputs raise `ValueError`.
     """
     model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
-    result, stats = _peaks_jit(model, speed, voltage, t_end, settings, preenergised, shape)
+    result, stats = _run(_peaks_chunk, model, speed, voltage, t_end, settings, preenergised, shape)
     _report_failures(result.status, raise_on_failure)
     return (result, stats) if return_stats else result
 
@@ -136,6 +165,8 @@ def simulate(
         raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
     model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
     ts = jnp.linspace(0.0, t_end, int(n_points))
-    result, stats = _trajectory_jit(model, speed, voltage, ts, settings, preenergised, shape)
+    result, stats = _run(
+        _trajectory_chunk, model, speed, voltage, ts, settings, preenergised, shape
+    )
     _report_failures(result.status, raise_on_failure)
     return (result, stats) if return_stats else result

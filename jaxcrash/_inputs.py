@@ -1,8 +1,9 @@
 """Validation and broadcasting of the scenario inputs (speed, voltage, t_end, model leaves).
 
-Every check raises `ValueError` with one line naming the value and what is allowed. Inputs are
-broadcast to one batch shape: `()` for a single scenario or `(N,)` for a batch, where speed,
-voltage and any model parameter may be a scalar or carry the leading `(N,)` axis.
+Every check raises `ValueError` with one line naming the value and what is allowed. Inputs share
+one batch shape: `()` for a single scenario or `(N,)` for a batch, where speed, voltage and any
+model parameter may be a scalar or carry the leading `(N,)` axis (speed and voltage are
+broadcast to it; scalar parameters stay shared by all lanes).
 """
 
 from __future__ import annotations
@@ -86,13 +87,6 @@ def batch_shape(model: AbstractCrashModel, *arrays) -> tuple[int, ...]:
     return shape
 
 
-def broadcast_model(model: AbstractCrashModel, shape: tuple[int, ...]) -> AbstractCrashModel:
-    """The model with every array leaf broadcast to `shape` (so it can be vmapped)."""
-    return jax.tree.map(
-        lambda leaf: jnp.broadcast_to(leaf, shape) if eqx.is_array(leaf) else leaf, model
-    )
-
-
 def prepare(model, speed, voltage, t_end):
     """Validate and broadcast. Returns (model, speed, voltage, t_end, batch shape).
 
@@ -109,4 +103,4 @@ def prepare(model, speed, voltage, t_end):
     dtype = jnp.result_type(float)
     speed = jnp.broadcast_to(jnp.asarray(speed, dtype), shape)
     voltage = jnp.broadcast_to(jnp.asarray(voltage, dtype), shape)
-    return broadcast_model(model, shape), speed, voltage, jnp.asarray(t_end, dtype), shape
+    return model, speed, voltage, jnp.asarray(t_end, dtype), shape

@@ -1,25 +1,37 @@
-"""The one integration path of the package: diffrax solves of a crash model, batched by vmap.
+"""The batch engine: the one integration path of the package.
 
-`solve_peaks` returns the tracked maxima (see `jaxcrash._tracking`) and the final state;
-`solve_trajectory` returns the states on a grid of times. Both work on one lane; the public
-functions vmap them over the batch. Failures never raise inside the solve: each lane gets a
-status code (`jaxcrash._metrics.STATUS_MESSAGES`) and the caller decides.
+Every public function (`simulate`, `peaks`, and what is built on them) integrates its scenarios
+here, as ONE diffrax solve of an ensemble state of shape `(state_size, N)`: the N lanes
+(scenarios) lie along the trailing axis and advance with a shared step size, so each step is a
+handful of vectorised array operations over all lanes instead of N separate solver loops
+(vmapping `diffeqsolve` runs every lane's while-loop in lock-step with masked updates, which is
+what makes the naive batched solve slow). The model's own `vector_field` is mapped over the
+lanes; there is no second copy of the model.
 
-Default solver: Tsit5 with a PID step-size controller at rtol = 1e-8, atol = 1e-10; chosen by the
-convergence study in `benchmarks/convergence.py` (see `benchmarks/CONVERGENCE.md`). The model's
-stiff mode (about -2e4 1/s) bounds the explicit step near 1.5e-4 s, so the step count barely
-depends on the tolerance and a tight tolerance costs almost nothing.
+Default solver: `LinearImplicitARK` (`jaxcrash._imex`), Kennedy and Carpenter's ARK4(3)6L[2]SA
+with each lane's Jacobian of the dynamic state implicit and the remainder explicit, under a PID
+step-size controller whose error norm is the worst lane's RMS over the dynamic state (see
+`benchmarks/RESULTS.md` for the measurements behind the choice). Large batches are cut into
+chunks (bounded memory) and each chunk is split across the local devices (`shard_map`); each
+device integrates its share with its own step sizes.
+
+Failures never raise inside the solve: each lane gets a status code
+(`jaxcrash._metrics.STATUS_MESSAGES`) and the caller decides.
 """
 
 from __future__ import annotations
+
+import functools
+import math
 
 import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optimistix as optx
-from diffrax._root_finder import use_stepsize_tol  # private in diffrax 0.7; pinned <0.8
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
+from ._imex import LinearImplicitARK, SparsityPattern
 from ._metrics import (
     STATUS_MAX_STEPS,
     STATUS_NON_FINITE,
@@ -32,121 +44,292 @@ from ._tracking import PeakTracking, TrackedMaxima, tracked_result
 
 
 class SolverSettings(eqx.Module):
-    """How a crash is integrated.
+    """How crashes are integrated.
 
-    - `solver`: a diffrax solver (default `diffrax.Tsit5()`).
-    - `rtol`, `atol`: tolerances of the PID step-size controller (atol in SI units of each state).
-    - `pcoeff`, `icoeff`: PID coefficients; 0.3/0.4 damp the step-size oscillation of an
-      explicit method at its stability limit (fewer rejected steps than pure I-control).
-    - `max_steps`: step limit of one solve; a lane that hits it is flagged, not returned as
-      silent garbage. About 10,000 steps are needed per simulated second.
+    - `solver`: a diffrax solver, or None (default) for the engine's `LinearImplicitARK`
+      (method `method`). Any diffrax solver works on the ensemble state; the default is the one
+      built for this model's structure.
+    - `method`: the additive Runge-Kutta pair of the default solver: `"kencarp4"` (default),
+      `"kencarp3"` or `"kencarp5"`.
+    - `rtol`, `atol`: tolerances of the PID step-size controller (atol in SI units of each
+      state). The error norm is the largest RMS over the lanes' dynamic states (positions,
+      velocities, MR internals); the energy accumulators are integrated with the same steps.
+    - `pcoeff`, `icoeff`: PID coefficients of the controller.
+    - `dt0`: first step [s].
+    - `max_steps`: step limit of one solve; lanes of a chunk that hits it are flagged.
+    - `chunk_size`: lanes per ensemble solve (the lanes of one ensemble share step sizes, so a
+      lane's result depends, at the level of the tolerances, on its companions). None
+      (default): the batch is spread evenly over the local devices in ensembles of at most
+      8,192 lanes (fastest). An explicit size fixes the ensembles, so results do not depend on
+      the number of devices. Larger batches run ensemble after ensemble: memory stays bounded.
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
-    solver: dfx.AbstractSolver = dfx.Tsit5()
-    rtol: float = eqx.field(static=True, default=1e-8)
-    atol: float = eqx.field(static=True, default=1e-10)
-    pcoeff: float = eqx.field(static=True, default=0.3)
-    icoeff: float = eqx.field(static=True, default=0.4)
-    max_steps: int = eqx.field(static=True, default=100_000)
+    solver: dfx.AbstractSolver | None = None
+    method: str = eqx.field(static=True, default="kencarp4")
+    rtol: float = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-8)
+    pcoeff: float = eqx.field(static=True, default=0.0)
+    icoeff: float = eqx.field(static=True, default=1.0)
+    dt0: float = eqx.field(static=True, default=1e-5)
+    max_steps: int = eqx.field(static=True, default=20_000)
+    chunk_size: int | None = eqx.field(static=True, default=None)
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
 
-    def controller(self) -> dfx.PIDController:
+    def __check_init__(self):
+        if self.chunk_size is not None and not (
+            isinstance(self.chunk_size, int) and self.chunk_size >= 1
+        ):
+            raise ValueError(f"chunk_size {self.chunk_size!r} is invalid: must be an integer >= 1")
+        for name in ("rtol", "atol", "dt0"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} {value!r} is invalid: must be finite and > 0")
+
+    def controller(self, n_dynamic: int, step_ts=None) -> dfx.PIDController:
+        def norm(scaled_error):
+            return jnp.sqrt(jnp.max(jnp.mean(scaled_error[:n_dynamic] ** 2, axis=0)))
+
         return dfx.PIDController(
-            rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff
+            rtol=self.rtol,
+            atol=self.atol,
+            pcoeff=self.pcoeff,
+            icoeff=self.icoeff,
+            norm=norm,
+            step_ts=step_ts,
         )
 
-    def resolved_solver(self) -> dfx.AbstractSolver:
-        """The solver, with an implicit solver's Newton tolerances set to the step-size
-        controller's (what diffrax does itself for an unwrapped solver)."""
-        solver = self.solver
-        if isinstance(solver, dfx.AbstractImplicitSolver):
-            finder = solver.root_finder
-            tols = {"rtol": self.rtol, "atol": self.atol, "norm": optx.rms_norm}
-            unset = [k for k in tols if getattr(finder, k) is use_stepsize_tol]
-            solver = eqx.tree_at(
-                lambda s: [getattr(s.root_finder, k) for k in unset],
-                solver,
-                [tols[k] for k in unset],
-            )
-        return solver
+    def resolved_solver(self, model, lanes: int) -> dfx.AbstractSolver:
+        if self.solver is not None:
+            return self.solver
+        # Small ensembles (single scenarios) are dominated by compile time, large ones by run
+        # time: loop over the stages in the former, unroll them in the latter.
+        return LinearImplicitARK(
+            jacobian_pattern(type(model)),
+            method=self.method,
+            unroll_stages=lanes > 64,
+            rate_tolerance=(self.rtol, self.atol),
+            rate_rows=(4, 5, 6, 7),  # the velocities: their rates are the decelerations
+        )
 
 
 DEFAULT_SETTINGS = SolverSettings()
 
 
+# ---- lanes ------------------------------------------------------------------------------------
+
+
+def _model_axes(model):
+    """vmap axes of the model's leaves: 0 for per-lane (N,) parameters, None for shared ones."""
+    return jax.tree.map(lambda leaf: 0 if eqx.is_array(leaf) and leaf.ndim == 1 else None, model)
+
+
+def over_lanes(fn):
+    """`fn(model, y, voltage)` of one lane, applied to an ensemble `y` (state, N), `voltage` (N,)
+    (outputs get the lane axis last)."""
+
+    def mapped(model, y, voltage):
+        return jax.vmap(fn, in_axes=(_model_axes(model), 1, 0), out_axes=-1)(model, y, voltage)
+
+    return mapped
+
+
 def _vector_field(t, y, args):
     model, voltage = args
-    return model.vector_field(t, y, voltage)
+    return over_lanes(lambda m, yy, v: m.vector_field(t, yy, v))(model, y, voltage)
 
 
 def _observe(t, y, args):
     model, voltage = args
-    return observables(model, y, voltage)
+    return over_lanes(observables)(model, y, voltage)
 
 
 def _energy(t, y, args):
-    model, _ = args
-    return total_energy(model, y)
+    model, voltage = args
+    return over_lanes(lambda m, yy, v: total_energy(m, yy))(model, y, voltage)
 
 
-def _status(solution: dfx.Solution, *outputs) -> jax.Array:
+@functools.cache
+def jacobian_pattern(model_class) -> SparsityPattern:
+    """Structural non-zeros of the model's Jacobian of the dynamic state, from one evaluation
+    at random parameters and a random state (exact zeros there are structural)."""
+    rng = np.random.default_rng(0)
+    with jax.ensure_compile_time_eval():
+        model = model_class()
+        changes = {
+            name: (abs(float(value)) or 1.0) * rng.uniform(0.5, 2.0)
+            for name, value in model.params().items()
+        }
+        model = model.with_params(changes)
+        n = model.n_dynamic
+        y = jnp.asarray(rng.normal(size=model.state_size))
+        voltage = 0.5 * sum(model.voltage_range or (0.0, 1.0))
+        jac = jax.jacfwd(lambda yy: model.vector_field(0.0, yy, voltage))(y)
+        return SparsityPattern.of(np.asarray(jac)[:n, :n])
+
+
+# ---- one chunk --------------------------------------------------------------------------------
+
+
+def _status(solution: dfx.Solution, alive, *outputs) -> jax.Array:
+    """Per-lane status of an ensemble solve (lanes on the last axis of every output)."""
     code = jnp.where(
         solution.result == dfx.RESULTS.successful,
         STATUS_OK,
         jnp.where(
-            solution.result == dfx.RESULTS.max_steps_reached, STATUS_MAX_STEPS, STATUS_SOLVER_FAILED
+            solution.result == dfx.RESULTS.max_steps_reached,
+            STATUS_MAX_STEPS,
+            STATUS_SOLVER_FAILED,
         ),
     )
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(o)) for o in jax.tree.leaves(outputs)]))
+    finite = alive
+    for out in jax.tree.leaves(outputs):
+        finite = finite & jnp.all(jnp.isfinite(out.reshape(-1, out.shape[-1])), axis=0)
     return jnp.where((code == STATUS_OK) & ~finite, STATUS_NON_FINITE, code)
 
 
-def _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preenergised):
-    y0 = model.initial_state(speed, voltage, preenergised)
+def _lane_alive(solver, solver_state, lanes):
+    """Lanes the default solver froze after a non-finite step are dead; others are alive."""
+    if isinstance(solver, PeakTracking):
+        solver, solver_state = solver.solver, solver_state[0]
+    if isinstance(solver, LinearImplicitARK):
+        return solver.lane_alive(solver_state)
+    return jnp.ones(lanes, dtype=bool)
+
+
+def _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preenergised, step_ts):
+    initial = over_lanes(lambda m, s, v: m.initial_state(s, v, preenergised))
+    y0 = initial(model, speed[None, :], voltage)
     return dfx.diffeqsolve(
         dfx.ODETerm(_vector_field),
         solver,
         t0=0.0,
         t1=t_end,
-        dt0=None,
+        dt0=settings.dt0,
         y0=y0,
         args=(model, voltage),
         saveat=saveat,
-        stepsize_controller=settings.controller(),
+        stepsize_controller=settings.controller(model.n_dynamic, step_ts),
         max_steps=settings.max_steps,
         adjoint=settings.adjoint,
         throw=False,
     )
 
 
-def solve_peaks(
-    model, speed, voltage, t_end, settings: SolverSettings, preenergised: bool
-) -> tuple[TrackedMaxima, jax.Array, jax.Array, dict]:
-    """One lane: (tracked maxima, final state, status, solver statistics)."""
-    solver = PeakTracking(settings.resolved_solver(), observe=_observe, invariant=_energy)
-    saveat = dfx.SaveAt(t1=True, solver_state=True)
-    solution = _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preenergised)
-    tracked = tracked_result(solution)
-    y_end = solution.ys[-1]
-    status = _status(solution, y_end, tracked.value)
-    return tracked, y_end, status, _stats(solution)
-
-
-def solve_trajectory(
-    model, speed, voltage, ts, settings: SolverSettings, preenergised: bool
-) -> tuple[jax.Array, jax.Array, dict]:
-    """One lane: (states at times `ts` (T, state), status, solver statistics)."""
-    saveat = dfx.SaveAt(ts=ts)
-    solution = _diffeqsolve(
-        model, speed, voltage, ts[-1], settings, saveat, settings.solver, preenergised
-    )
-    return solution.ys, _status(solution, solution.ys), _stats(solution)
-
-
-def _stats(solution: dfx.Solution) -> dict:
+def _stats(solution: dfx.Solution, lanes: int) -> dict:
     return {
-        "num_steps": solution.stats["num_steps"],
-        "num_accepted_steps": solution.stats["num_accepted_steps"],
-        "num_rejected_steps": solution.stats["num_rejected_steps"],
+        key: jnp.broadcast_to(solution.stats[key], (lanes,))
+        for key in ("num_steps", "num_accepted_steps", "num_rejected_steps")
     }
+
+
+def chunk_peaks(model, speed, voltage, t_end, settings, preenergised):
+    """One chunk of N lanes: (tracked maxima (Q, N), final states (state, N), status (N,),
+    stats)."""
+    lanes = speed.shape[0]
+    inner = settings.resolved_solver(model, lanes)
+    solver = PeakTracking(inner, observe=_observe, invariant=_energy)
+    saveat = dfx.SaveAt(t1=True, solver_state=True)
+    solution = _diffeqsolve(
+        model, speed, voltage, t_end, settings, saveat, solver, preenergised, None
+    )
+    tracked: TrackedMaxima = tracked_result(solution)
+    y_end = solution.ys[-1]
+    alive = _lane_alive(solver, solution.solver_state, lanes)
+    status = _status(solution, alive, y_end, tracked.value)
+    return tracked, y_end, status, _stats(solution, lanes)
+
+
+def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
+    """One chunk of N lanes: (states (T, state, N) at times `ts`, status (N,), stats). The
+    steps are made to land on every time of `ts`, so no interpolation is involved."""
+    lanes = speed.shape[0]
+    solver = settings.resolved_solver(model, lanes)
+    saveat = dfx.SaveAt(ts=ts, solver_state=True)
+    solution = _diffeqsolve(
+        model, speed, voltage, ts[-1], settings, saveat, solver, preenergised, ts
+    )
+    alive = _lane_alive(solver, solution.solver_state, lanes)
+    return solution.ys, _status(solution, alive, solution.ys), _stats(solution, lanes)
+
+
+# ---- chunks and devices -----------------------------------------------------------------------
+
+
+def is_lane_leaf(leaf) -> bool:
+    """A per-lane leaf: an array with a leading lane axis."""
+    return eqx.is_array(leaf) and leaf.ndim >= 1
+
+
+@eqx.filter_jit
+def _run_chunk(chunk_fn, devices, lane_inputs, shared):
+    """One chunk through `chunk_fn(lane_inputs, shared)`, split across `devices` when there are
+    several: every device integrates its share of the lanes as its own ensemble, with its own
+    step sizes and no communication."""
+    if len(devices) == 1:
+        return chunk_fn(lane_inputs, shared)
+    shared_arrays, shared_static = eqx.partition(shared, eqx.is_array)
+    lane_arrays, lane_static = eqx.partition(lane_inputs, eqx.is_array)
+
+    def local(lane_arrays, shared_arrays):
+        return chunk_fn(
+            eqx.combine(lane_arrays, lane_static),
+            eqx.combine(shared_arrays, shared_static),
+        )
+
+    mesh = Mesh(np.asarray(devices), ("lanes",))
+    specs = (
+        jax.tree.map(lambda _: PartitionSpec("lanes"), lane_arrays),
+        jax.tree.map(lambda _: PartitionSpec(), shared_arrays),
+    )
+    return jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=specs,
+        out_specs=PartitionSpec("lanes"),
+        check_vma=False,
+    )(lane_arrays, shared_arrays)
+
+
+MAX_AUTO_CHUNK = 8192
+
+
+def chunk_layout(lanes: int, chunk_size: int | None, n_devices: int) -> tuple[int, int]:
+    """(lanes per ensemble, devices used). An explicit `chunk_size` fixes the ensembles
+    (lanes [k c, (k + 1) c) always share one solve, whatever the number of devices); None
+    spreads the batch evenly over the devices in ensembles of at most `MAX_AUTO_CHUNK`."""
+    if chunk_size is None:
+        chunk_size = min(MAX_AUTO_CHUNK, -(-lanes // n_devices))
+    size = min(chunk_size, lanes)
+    n_chunks = -(-lanes // size)
+    return size, min(n_devices, n_chunks)
+
+
+def run_in_chunks(chunk_fn, lane_inputs, shared, lanes: int, settings: SolverSettings):
+    """Evaluate `chunk_fn(lane_inputs, shared)` over `lanes` lanes in ensembles of
+    `chunk_layout(...)` lanes and return its outputs (lane axis first on every leaf),
+    concatenated.
+
+    Every array leaf of `lane_inputs` has the lane axis first; `shared` holds what all lanes
+    share. The last ensemble is padded with copies of its last lane (a copy changes neither
+    the step sizes nor the results), so every ensemble has the same shape and compiles once.
+    With several local devices, each device integrates one ensemble at a time.
+    """
+    devices = tuple(jax.local_devices())
+    size, n_used = chunk_layout(lanes, settings.chunk_size, len(devices))
+    starts = list(range(0, lanes, size))
+    outputs = []
+    for first in range(0, len(starts), n_used):
+        group = starts[first : first + n_used]
+        index = np.concatenate(
+            [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in group]
+        )
+        chunk = jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)
+        out = _run_chunk(chunk_fn, devices[: len(group)], chunk, shared)
+        keep = np.concatenate(
+            [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
+        )
+        outputs.append(jax.tree.map(lambda leaf: leaf[keep], out))  # noqa: B023
+    if len(outputs) == 1:
+        return outputs[0]
+    return jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *outputs)

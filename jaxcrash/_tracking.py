@@ -14,7 +14,7 @@ Read the result from `diffeqsolve(..., saveat=SaveAt(t1=True, solver_state=True)
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import diffrax as dfx
 import equinox as eqx
@@ -60,16 +60,24 @@ def hermite_maximum(t0, t1, p0, d0, p1, d1):
     q = -0.5 * (b + jnp.where(b >= 0, root, -root))
     s_a = _safe_divide(q, a)
     s_b = _safe_divide(c, q)
-    candidates = [jnp.zeros_like(p0), jnp.ones_like(p0)]
+
+    def at(s):
+        return p0 + s * (hd0 + s * (c2 + s * c3))
+
+    # Running comparison of the candidates (ends first, then the critical points inside);
+    # elementwise selects vectorise better than stacking and gathering.
+    value, s_best = p0, jnp.zeros_like(p0)
+    value, s_best = jnp.where(p1 > value, p1, value), jnp.where(p1 > value, 1.0, s_best)
     for s in (s_a, s_b):
         inside = (disc >= 0) & (s > 0) & (s < 1)
-        candidates.append(jnp.where(inside, s, 0.0))
-    s = jnp.stack(candidates)
-    values = p0 + s * (hd0 + s * (c2 + s * c3))
-    best = jnp.argmax(values, axis=0)
-    value = jnp.take_along_axis(values, best[None], axis=0)[0]
-    time = t0 + h * jnp.take_along_axis(s, best[None], axis=0)[0]
-    return value, time
+        s = jnp.where(inside, s, 0.0)
+        candidate = at(s)
+        better = inside & (candidate > value)
+        value, s_best = (
+            jnp.where(better, candidate, value),
+            jnp.where(better, s, s_best),
+        )
+    return value, t0 + h * s_best
 
 
 class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
@@ -114,8 +122,9 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     def error_order(self, terms):
         return self.solver.error_order(terms)
 
-    def _observe_with_rate(self, terms, t, y, args):
-        rate_of_y = self.solver.func(terms, t, y, args)
+    def _observe_with_rate(self, terms, t, y, args, rate_of_y=None):
+        if rate_of_y is None:
+            rate_of_y = self.solver.func(terms, t, y, args)
         return jax.jvp(lambda yy: self.observe(t, yy, args), (y,), (rate_of_y,))
 
     def init(self, terms, t0, t1, y0, args):
@@ -137,7 +146,11 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         y1, y_error, dense_info, inner, result = self.solver.step(
             terms, t0, t1, y0, args, inner, made_jump
         )
-        q1, dq1 = self._observe_with_rate(terms, t1, y1, args)
+        rate = getattr(self.solver, "end_rate", None)
+        q1, dq1 = self._observe_with_rate(terms, t1, y1, args, rate and rate(inner))
+        # Materialise the observables once: otherwise XLA may fuse their evaluation into each
+        # of the many uses in the Hermite maximum and recompute it there.
+        q1, dq1 = jax.lax.optimization_barrier((q1, dq1))
         value, time = hermite_maximum(t0, t1, tracked.previous, tracked.previous_rate, q1, dq1)
         better = value > tracked.value
         drift = jnp.abs(self.invariant(t1, y1, args) - tracked.invariant_start)

@@ -18,6 +18,20 @@ def _close(a, b, rtol=1e-12):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=1e-12)
 
 
+def _agree(lane, one):
+    """A lane of a batch and the same scenario alone share no step sizes (a batch is one
+    ensemble with common steps), so they agree to the solver's accuracy, not bit for bit."""
+    for name in ("displacement_m", "deceleration_ms2", "mr_energy_paper_J", "mr_work_J"):
+        a, b = getattr(lane, name), getattr(one, name)
+        if a is not None:
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4)
+    for stage in one.force_N:
+        np.testing.assert_allclose(lane.force_N[stage], one.force_N[stage], rtol=1e-4)
+    for name in ("displacement_time_s", "deceleration_time_s"):
+        np.testing.assert_allclose(getattr(lane, name), getattr(one, name), atol=5e-4)
+    assert int(lane.status) == int(one.status) == 0
+
+
 def test_batch_equals_one_by_one():
     model = jc.ProposedModel()
     speeds = np.array([25.0, 56.0, 90.0]) * KMH
@@ -26,7 +40,7 @@ def test_batch_equals_one_by_one():
     assert batch.displacement_m.shape == (3, 4) and batch.status.shape == (3,)
     for i in range(3):
         one = jc.peaks(model, speeds[i], voltages[i])
-        _close(jax.tree.map(lambda a: a[i], batch), one, rtol=1e-10)
+        _agree(jax.tree.map(lambda a: a[i], batch), one)
 
 
 def test_batched_parameters_equal_one_by_one():
@@ -36,7 +50,7 @@ def test_batched_parameters_equal_one_by_one():
     assert batch.deceleration_ms2.shape == (2, 4)
     for i in range(2):
         one = jc.peaks(jc.ProposedModel().with_params({"absorber.c3": c3[i]}), 56 * KMH, 2.5)
-        _close(jax.tree.map(lambda a: a[i], batch), one, rtol=1e-10)
+        _agree(jax.tree.map(lambda a: a[i], batch), one)
 
 
 def test_simulate_batch_shapes_and_one_by_one():
@@ -46,7 +60,7 @@ def test_simulate_batch_shapes_and_one_by_one():
     assert batch.x.shape == (2, 51, 4) and batch.t.shape == (2, 51)
     assert batch.force_N["mr"].shape == (2, 51)
     one = jc.simulate(model, speeds[1], 2.5, n_points=51)
-    np.testing.assert_allclose(batch.x[1], one.x, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(batch.x[1], one.x, rtol=1e-5, atol=1e-7)
 
 
 def test_mismatched_batch_shapes_raise():
@@ -113,8 +127,11 @@ def test_gradients_match_finite_differences():
     central finite differences of the simulator, for parameters of every group and the speed."""
     model, speed = jc.ProposedModel(), 56 * KMH
 
+    # Tight tolerances: the finite differences need the simulator smooth to ~1e-9.
+    settings = jc.SolverSettings(rtol=1e-9, atol=1e-11)
+
     def metrics(m, s):
-        p = jc.peaks(m, s, 2.5)
+        p = jc.peaks(m, s, 2.5, settings=settings)
         return jnp.stack([fn(p) for fn in METRICS.values()])
 
     grad_model, grad_speed = eqx.filter_jacrev(lambda ms: metrics(*ms))((model, jnp.asarray(speed)))
@@ -136,15 +153,15 @@ def test_gradients_match_finite_differences():
 
 
 def test_failing_lane_is_flagged_and_the_rest_survive():
-    k1b = jnp.array([1_141_520.38, 1e13, 1_141_520.38])  # lane 1 is absurdly stiff
-    model = jc.ProposedModel().with_params({"vehicle.k1b": k1b})
+    gain = jnp.array([1107.2, 1e200, 1107.2])  # lane 1's Bouc-Wen variable overflows
+    model = jc.ProposedModel().with_params({"mr.A": gain})
     settings = jc.SolverSettings(max_steps=5000)
     with pytest.warns(RuntimeWarning, match="1 of 3 lanes failed"):
         p = jc.peaks(model, 35 * KMH, 2.5, settings=settings)
-    assert p.status.tolist() == [0, 1, 0]
+    assert p.status.tolist() == [0, 3, 0]
     assert np.all(np.isnan(p.displacement_m[1])) and np.all(np.isfinite(p.displacement_m[0]))
     good = jc.peaks(jc.ProposedModel(), 35 * KMH, 2.5, settings=settings)
-    np.testing.assert_allclose(p.displacement_m[2], good.displacement_m, rtol=1e-12)
+    _agree(jax.tree.map(lambda a: a[2], p), good)
     with pytest.raises(jc.SimulationError, match="1 of 3 lanes"):
         jc.peaks(model, 35 * KMH, 2.5, settings=settings, raise_on_failure=True)
 

@@ -3,9 +3,10 @@
 - `jc.simulate` at its saved times: x relative to max |x|, v relative to V0, tolerance 1e-6.
   The accelerations are checked too, relative to max |a|, but only to 1e-4: a = A y multiplies
   the small error of the velocity difference v1 - v2 by c1b / M2 ~ 1.1e4 1/s (the stiff bumper
-  coupling), so a solver at rtol 1e-8 gives a ~ 1e-6-1e-5 relative error there.
+  coupling), so the engine at its default rtol 1e-6 gives a ~ 1e-5 relative error there.
 - `jc.peaks` displacement (and deceleration) peaks against a fine-grid + bounded-refine maximum
-  of the exact solution (`reference.base_exact_peaks`): values to 1e-6 relative, times to 1e-4 s.
+  of the exact solution (`reference.base_exact_peaks`): values to 3e-5 relative (the engine's
+  default tolerances give ~1e-5; the project's requirement is 1e-4), times to 1e-4 s.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import reference as R
 SPEEDS_KMH = (20.0, 56.0, 100.0)
 STATE_TOL = 1e-6
 ACC_TOL = 1e-4
-PEAK_RTOL = 1e-6
+PEAK_RTOL = 3e-5
 TIME_TOL_S = 1e-4
 
 
