@@ -62,6 +62,10 @@ class SolverSettings(eqx.Module):
       (default): the batch is spread evenly over the local devices in ensembles of at most
       8,192 lanes (fastest). An explicit size fixes the ensembles, so results do not depend on
       the number of devices. Larger batches run ensemble after ensemble: memory stays bounded.
+    - `control_decelerations`: hold the decelerations (the velocities' rates) to the tolerances
+      as well as the state (default True). Without it the default solver takes 3-4x fewer
+      steps, but a deceleration peak that falls in the fast transient right after impact (M2's,
+      at about 0.3 ms) can be off by a few 1e-4.
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
@@ -74,6 +78,7 @@ class SolverSettings(eqx.Module):
     dt0: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=20_000)
     chunk_size: int | None = eqx.field(static=True, default=None)
+    control_decelerations: bool = eqx.field(static=True, default=True)
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
 
     def __check_init__(self):
@@ -108,7 +113,7 @@ class SolverSettings(eqx.Module):
             jacobian_pattern(type(model)),
             method=self.method,
             unroll_stages=lanes > 64,
-            rate_tolerance=(self.rtol, self.atol),
+            rate_tolerance=(self.rtol, self.atol) if self.control_decelerations else None,
             rate_rows=(4, 5, 6, 7),  # the velocities: their rates are the decelerations
         )
 
