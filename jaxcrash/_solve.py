@@ -302,9 +302,11 @@ MAX_AUTO_CHUNK = 8192
 def chunk_layout(lanes: int, chunk_size: int | None, n_devices: int) -> tuple[int, int]:
     """(lanes per ensemble, devices used). An explicit `chunk_size` fixes the ensembles
     (lanes [k c, (k + 1) c) always share one solve, whatever the number of devices); None
-    spreads the batch evenly over the devices in ensembles of at most `MAX_AUTO_CHUNK`."""
-    if chunk_size is None:
-        chunk_size = min(MAX_AUTO_CHUNK, -(-lanes // n_devices))
+    spreads the batch evenly over the devices in equal ensembles of at most `MAX_AUTO_CHUNK`
+    (20,000 lanes on 2 devices: 4 ensembles of 5,000, two per device)."""
+    if chunk_size is None:  # equal ensembles, a whole number of them per device
+        rounds = -(-lanes // (n_devices * MAX_AUTO_CHUNK))
+        chunk_size = -(-lanes // (n_devices * rounds))
     size = min(chunk_size, lanes)
     n_chunks = -(-lanes // size)
     return size, min(n_devices, n_chunks)

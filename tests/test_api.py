@@ -224,3 +224,27 @@ def test_an_implicit_solver_can_be_selected():
     default = jc.peaks(jc.BaseModel(), 35 * KMH, t_end=0.05)
     np.testing.assert_allclose(implicit.displacement_m, default.displacement_m, rtol=1e-5)
     np.testing.assert_allclose(implicit.deceleration_ms2, default.deceleration_ms2, rtol=1e-4)
+
+
+def test_chunk_layout_is_balanced_and_explicit_sizes_are_kept():
+    from jaxcrash._solve import chunk_layout
+
+    assert chunk_layout(20_000, None, 2) == (5_000, 2)  # 4 equal ensembles, 2 per device
+    assert chunk_layout(20_000, None, 1) == (6_667, 1)
+    assert chunk_layout(1, None, 2) == (1, 1)
+    assert chunk_layout(5, 2, 4) == (2, 3)  # explicit size: 3 ensembles, one device each
+
+
+def test_ensembles_are_independent_and_padding_changes_nothing():
+    """With an explicit chunk_size the lanes [2k, 2k + 2) form one ensemble whatever the batch;
+    the last, short ensemble is padded with copies of its lane, which changes no step."""
+    model = jc.ProposedModel()
+    speeds = np.array([25.0, 40.0, 56.0, 70.0, 90.0]) * KMH
+    volts = np.array([0.0, 0.6, 1.2, 1.9, 2.5])
+    chunked = jc.peaks(model, speeds, volts, settings=jc.SolverSettings(chunk_size=2))
+    pair = jc.peaks(model, speeds[2:4], volts[2:4])
+    last = jc.peaks(model, speeds[4], volts[4])
+    # Equal up to rounding (differently shaped arrays vectorise differently); a different
+    # ensemble would differ at the 1e-6 level of the tolerances.
+    _close(jax.tree.map(lambda a: a[2:4], chunked), pair, rtol=1e-9)
+    _close(jax.tree.map(lambda a: a[4], chunked), last, rtol=1e-9)
