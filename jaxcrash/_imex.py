@@ -1,26 +1,26 @@
-"""An ensemble IMEX solver for diffrax: additive Runge-Kutta with a shared linear implicit part.
+"""An ensemble IMEX solver for diffrax: additive Runge-Kutta with a per-lane linear implicit part.
 
 The crash models are stiff only through linear damping links (the vehicle's M1-M2 link and the
 piston between M3 and M4, eigenvalues near -2e4 and -2e3 1/s), while everything nonlinear (the
 Bouc-Wen hysteresis, the voltage-dependent MR coefficients) is slow. `LinearImplicitARK` splits
-the vector field exactly as
+the vector field of each lane exactly as
 
-    f(t, y) = L y  +  [f(t, y) - L y]
+    f(t, y) = J y  +  [f(t, y) - J y]
               implicit   explicit
 
-where `L` is the Jacobian of the leading (mechanical) block of the state, evaluated once per step
-at a reference state by a user-supplied `linearise(t, y, args)`. It integrates the split with one
-of Kennedy and Carpenter's additive Runge-Kutta pairs (ARK4(3)6L[2]SA by default, the tableaus
-of `diffrax.KenCarp3/4/5`): the implicit part is L-stable, so the stiff links no longer bound the
-step, and because the implicit part is linear every implicit stage is one matrix product with
-(I - h gamma L)^-1.
+where `J` is that lane's Jacobian of the leading block of the state (the dynamic variables),
+evaluated at the start of every step by forward-mode AD. It integrates the split with one of
+Kennedy and Carpenter's additive Runge-Kutta pairs (ARK4(3)6L[2]SA by default, the tableaus of
+`diffrax.KenCarp3/4/5`): the implicit part is L-stable, so the stiff links no longer bound the
+step, and because it is linear every implicit stage is one solve with the LU factors of
+I - h gamma J, formed once per step. No Newton iteration is needed.
 
 **Ensembles.** The state is a 2-D array `(n_state, N)`: `N` lanes (scenarios) along the trailing
-axis, all advanced with one shared step size. `L` is shared by the lanes too, so the inverse is
-formed once per step for the whole ensemble and every lane pays only small dense products; the
-splitting stays exact for every lane whatever `L` is, only the step size that keeps the explicit
-part stable depends on how well `L` represents a lane. Use it with
-`PIDController(norm=lane_max_norm)` so that the worst lane controls the step.
+axis, all advanced with one shared step size. The lanes' Jacobians and LU factors are written
+out entry by entry over the lane axis (`SparsityPattern`, `lane_jacobian`, `lu_factor`), so every
+operation is a vectorised loop over the lanes. (A Jacobian shared by all lanes was measured
+and rejected: lanes at different voltages differ in their stiff structure, and a mixed batch
+then needed ten times the steps.)
 
 **Failing lanes.** A lane whose step is non-finite has it rejected (its error is made infinite);
 once the step size is below `min_step` such a lane is frozen and marked dead in the solver state
@@ -46,14 +46,6 @@ _METHODS = {
     "kencarp5": dfx.KenCarp5,
 }
 _ORDERS = {"kencarp3": 3, "kencarp4": 4, "kencarp5": 5}
-
-
-def lane_max_norm(x) -> jax.Array:
-    """Step-size norm of an ensemble state `(n_state, N)`: the largest per-lane RMS."""
-    leaves = jax.tree.leaves(x)
-    squares = sum(jnp.sum(leaf**2, axis=0) for leaf in leaves)
-    size = sum(leaf.shape[0] for leaf in leaves)
-    return jnp.sqrt(jnp.max(squares) / size)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,9 +231,6 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
       the state).
     - `method`: `"kencarp4"` (default, order 4 with an embedded order 3), `"kencarp3"` or
       `"kencarp5"`.
-    - `jacobian_every`: re-evaluate the lanes' Jacobians every this many steps (in between the
-      last one is reused: the splitting stays exact, only the step size the explicit part
-      allows can suffer).
     - `min_step`: [s] a lane whose step is still non-finite at a step size below this is frozen
       and marked dead.
     - `unroll_stages`: write the stages out (faster to run) instead of looping over them
@@ -252,7 +241,6 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
 
     pattern: SparsityPattern
     method: str = eqx.field(static=True, default="kencarp4")
-    jacobian_every: int = eqx.field(static=True, default=1)
     min_step: float = eqx.field(static=True, default=1e-9)
     unroll_stages: bool = eqx.field(static=True, default=False)
     rate_tolerance: tuple[float, float] | None = eqx.field(static=True, default=None)
@@ -272,13 +260,15 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         return _ORDERS[self.method]
 
     def _jacobian(self, terms, t, y, args):
-        fn = lambda yy: terms.vf(t, yy, args)
+        def fn(yy):
+            return terms.vf(t, yy, args)
+
         return jax.lax.stop_gradient(lane_jacobian(fn, y, self.pattern))
 
     def init(self, terms, t0, t1, y0, args):
         f0 = terms.vf(t0, y0, args)
         alive = jnp.ones(y0.shape[-1], dtype=bool)
-        return f0, alive, self._jacobian(terms, t0, y0, args), jnp.zeros((), jnp.int32)
+        return f0, alive
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
@@ -370,16 +360,9 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         tab = _tableau(self.method)
         pattern = self.pattern
-        f0, alive, jac, count = solver_state
+        f0, alive = solver_state
         f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: f0)
-        if self.jacobian_every == 1:
-            jac = self._jacobian(terms, t0, y0, args)
-        else:
-            jac = jax.lax.cond(
-                count % self.jacobian_every == 0,
-                lambda: self._jacobian(terms, t0, y0, args),
-                lambda: jac,
-            )
+        jac = self._jacobian(terms, t0, y0, args)
         h = t1 - t0
         hg = h * tab.gamma
         lu = lu_factor(jac, hg, pattern)
@@ -403,11 +386,5 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         y1 = jnp.where(ok, y1, y0)
         f1 = jnp.where(ok, f1, f0)
         y_error = jnp.where(ok, y_error, jnp.where(alive, jnp.inf, 0.0))
-        dense_info = dict(y0=y0, y1=y1, k=h * jnp.stack(list(stages_f)))
-        return (
-            y1,
-            y_error,
-            dense_info,
-            (f1, alive, jac, count + 1),
-            dfx.RESULTS.successful,
-        )
+        dense_info = {"y0": y0, "y1": y1, "k": h * jnp.stack(list(stages_f))}
+        return y1, y_error, dense_info, (f1, alive), dfx.RESULTS.successful

@@ -11,9 +11,10 @@ lanes; there is no second copy of the model.
 Default solver: `LinearImplicitARK` (`jaxcrash._imex`), Kennedy and Carpenter's ARK4(3)6L[2]SA
 with each lane's Jacobian of the dynamic state implicit and the remainder explicit, under a PID
 step-size controller whose error norm is the worst lane's RMS over the dynamic state (see
-`benchmarks/RESULTS.md` for the measurements behind the choice). Large batches are cut into
-chunks (bounded memory) and each chunk is split across the local devices (`shard_map`); each
-device integrates its share with its own step sizes.
+`benchmarks/README.md` and `benchmarks/RESULTS.md` for the measurements behind the choice).
+Large batches are cut into ensembles of bounded size (bounded memory), run one after another;
+with several local devices each device integrates one ensemble at a time (`shard_map`), with
+its own step sizes.
 
 Failures never raise inside the solve: each lane gets a status code
 (`jaxcrash._metrics.STATUS_MESSAGES`) and the caller decides.
@@ -29,6 +30,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
+from diffrax._root_finder import use_stepsize_tol  # private in diffrax 0.7; pinned <0.8
 from jax.sharding import Mesh, PartitionSpec
 
 from ._imex import LinearImplicitARK, SparsityPattern
@@ -105,8 +108,21 @@ class SolverSettings(eqx.Module):
         )
 
     def resolved_solver(self, model, lanes: int) -> dfx.AbstractSolver:
+        """The solver for an ensemble of `lanes` lanes of `model`. A user-chosen implicit
+        diffrax solver gets its Newton tolerances set to the controller's (diffrax does that
+        itself only for an unwrapped solver, and the engine wraps it in `PeakTracking`)."""
         if self.solver is not None:
-            return self.solver
+            solver = self.solver
+            if isinstance(solver, dfx.AbstractImplicitSolver):
+                finder = solver.root_finder
+                tols = {"rtol": self.rtol, "atol": self.atol, "norm": optx.rms_norm}
+                unset = [k for k in tols if getattr(finder, k) is use_stepsize_tol]
+                solver = eqx.tree_at(
+                    lambda s: [getattr(s.root_finder, k) for k in unset],
+                    solver,
+                    [tols[k] for k in unset],
+                )
+            return solver
         # Small ensembles (single scenarios) are dominated by compile time, large ones by run
         # time: loop over the stages in the former, unroll them in the latter.
         return LinearImplicitARK(
@@ -331,7 +347,7 @@ def run_in_chunks(chunk_fn, lane_inputs, shared, lanes: int, settings: SolverSet
         index = np.concatenate(
             [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in group]
         )
-        chunk = jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)
+        chunk = jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)  # noqa: B023
         out = _run_chunk(chunk_fn, devices[: len(group)], chunk, shared)
         keep = np.concatenate(
             [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
