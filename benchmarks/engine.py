@@ -65,7 +65,7 @@ def engine_run(n: int, seed: int = 0, control_decelerations: bool = True):
 
     speeds, volts = scenarios(n, seed)
     model = jc.ProposedModel()
-    settings = jc.SolverSettings(control_decelerations=control_decelerations)
+    settings = jc.SolverSettings(deceleration_tolerance=1.0 if control_decelerations else None)
     t0 = time.perf_counter()
     p, stats = jc.peaks(model, speeds, volts, return_stats=True, settings=settings)
     jax.block_until_ready(p)
@@ -76,8 +76,12 @@ def engine_run(n: int, seed: int = 0, control_decelerations: bool = True):
     seconds = time.perf_counter() - t0
     d = p.to_dict()
     vectors = [
-        peak_vector({k: (d[k][i] if k != "force_N" else {s: d[k][s][i] for s in STAGES})
-                     for k in ("displacement_m", "deceleration_ms2", "force_N")})
+        peak_vector(
+            {
+                k: (d[k][i] if k != "force_N" else {s: d[k][s][i] for s in STAGES})
+                for k in ("displacement_m", "deceleration_ms2", "force_N")
+            }
+        )
         for i in range(min(n, 200))
     ]
     return seconds, first - seconds, np.asarray(vectors), float(np.mean(stats["num_steps"]))
@@ -96,10 +100,16 @@ def scipy_run(method, speeds, volts, rtol=1e-6, atol=1e-8):
     for s, v in zip(speeds, volts, strict=True):
         y0 = np.zeros(11)
         y0[4:8] = s
-        sols.append(solve_ivp(
-            lambda t, y, v=v: R._proposed_rhs(t, y, v, veh, mr, ab)[:11], (0.0, 0.3), y0,
-            method=method, rtol=rtol, atol=atol,
-        ))
+        sols.append(
+            solve_ivp(
+                lambda t, y, v=v: R._proposed_rhs(t, y, v, veh, mr, ab)[:11],
+                (0.0, 0.3),
+                y0,
+                method=method,
+                rtol=rtol,
+                atol=atol,
+            )
+        )
     seconds = time.perf_counter() - t0
     vectors = []
     for sol, v in zip(sols, volts, strict=True):
@@ -125,12 +135,20 @@ def naive_run(solver_name, speeds, volts, rtol, atol):
 
     def one(s, v):
         sol = dfx.diffeqsolve(
-            dfx.ODETerm(lambda t, y, a: model.vector_field(t, y, v)), solver, 0.0, 0.3, None,
-            model.initial_state(s, v), saveat=dfx.SaveAt(ts=ts),
-            stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol), max_steps=100_000,
+            dfx.ODETerm(lambda t, y, a: model.vector_field(t, y, v)),
+            solver,
+            0.0,
+            0.3,
+            None,
+            model.initial_state(s, v),
+            saveat=dfx.SaveAt(ts=ts),
+            stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol),
+            max_steps=100_000,
         )
         acc = jax.vmap(lambda y: model.accelerations(y, v))(sol.ys)
-        forces = jax.vmap(lambda y: jnp.stack([model.stage_forces(y, v)[k] for k in STAGES]))(sol.ys)
+        forces = jax.vmap(lambda y: jnp.stack([model.stage_forces(y, v)[k] for k in STAGES]))(
+            sol.ys
+        )
         return jnp.concatenate([sol.ys[:, :4].max(0), (-acc).max(0), jnp.abs(forces).max(0)])
 
     fn = jax.jit(jax.vmap(one))
@@ -145,7 +163,10 @@ def references(n_ref, seed=0):
     import reference as R
 
     speeds, volts = scenarios(n_ref, seed)
-    return [peak_vector(R.solve_reference("proposed", s, v, 0.3)) for s, v in zip(speeds, volts, strict=True)]
+    return [
+        peak_vector(R.solve_reference("proposed", s, v, 0.3))
+        for s, v in zip(speeds, volts, strict=True)
+    ]
 
 
 # ---- child process for the device counts -------------------------------------------------------
@@ -155,15 +176,22 @@ def child(n: int, control: bool):
     seconds, compile_s, vectors, steps = engine_run(n, control_decelerations=control)
     import jax
 
-    json.dump({"devices": jax.local_device_count(), "seconds": seconds, "compile_s": compile_s,
-               "steps": steps, "vectors": vectors.tolist()}, sys.stdout)
+    json.dump(
+        {
+            "devices": jax.local_device_count(),
+            "seconds": seconds,
+            "compile_s": compile_s,
+            "steps": steps,
+            "vectors": vectors.tolist(),
+        },
+        sys.stdout,
+    )
 
 
 def engine_in_child(n: int, devices: int, control: bool) -> dict:
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     cmd = [sys.executable, __file__, "--child", str(n)] + ([] if control else ["--fast"])
-    out = subprocess.run(cmd, env=env, check=True,
-                         capture_output=True, text=True)
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
 
 
@@ -179,8 +207,10 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return (f"{cpu}, {os.cpu_count()} cores; Python {platform.python_version()}, "
-            f"jax {jax.__version__}, diffrax {diffrax.__version__}, numpy float64")
+    return (
+        f"{cpu}, {os.cpu_count()} cores; Python {platform.python_version()}, "
+        f"jax {jax.__version__}, diffrax {diffrax.__version__}, numpy float64"
+    )
 
 
 def main():
@@ -204,22 +234,45 @@ def main():
     rows = []
     lsoda_s, lsoda_v = scipy_run("LSODA", speeds[:n_lsoda], volts[:n_lsoda])
     lsoda_rate = n_lsoda / lsoda_s
-    rows.append(("scipy LSODA rtol 1e-6, one at a time", lsoda_rate,
-                 worst_error(lsoda_v[:n_ref], refs), n_lsoda))
+    rows.append(
+        (
+            "scipy LSODA rtol 1e-6, one at a time",
+            lsoda_rate,
+            worst_error(lsoda_v[:n_ref], refs),
+            n_lsoda,
+        )
+    )
     radau_s, radau_v = scipy_run("Radau", speeds[:n_radau], volts[:n_radau])
-    rows.append(("scipy Radau rtol 1e-6, one at a time", n_radau / radau_s,
-                 worst_error(radau_v[: min(n_ref, n_radau)], refs[: min(n_ref, n_radau)]), n_radau))
+    rows.append(
+        (
+            "scipy Radau rtol 1e-6, one at a time",
+            n_radau / radau_s,
+            worst_error(radau_v[: min(n_ref, n_radau)], refs[: min(n_ref, n_radau)]),
+            n_radau,
+        )
+    )
     for name, rtol in (("Kvaerno5", 1e-6), ("Tsit5", 1e-6)):
         s, v = naive_run(name, speeds[:n_naive], volts[:n_naive], rtol, rtol * 1e-2)
-        rows.append((f"naive jit(vmap(diffeqsolve)) {name} rtol {rtol:g}, SaveAt 301 ts",
-                     n_naive / s, worst_error(v[:n_ref], refs), n_naive))
+        rows.append(
+            (
+                f"naive jit(vmap(diffeqsolve)) {name} rtol {rtol:g}, SaveAt 301 ts",
+                n_naive / s,
+                worst_error(v[:n_ref], refs),
+                n_naive,
+            )
+        )
     engines = {}
-    for control, label in ((True, "default"), (False, "control_decelerations=False")):
+    for control, label in ((True, "default"), (False, "deceleration_tolerance=None")):
         for d in (1, 2):
             r = engines[(label, d)] = engine_in_child(n_engine, d, control)
-            rows.append((f"jaxcrash.peaks engine ({label}), {d} device{'s' if d > 1 else ''}",
-                         n_engine / r["seconds"],
-                         worst_error(np.asarray(r["vectors"])[:n_ref], refs), n_engine))
+            rows.append(
+                (
+                    f"jaxcrash.peaks engine ({label}), {d} device{'s' if d > 1 else ''}",
+                    n_engine / r["seconds"],
+                    worst_error(np.asarray(r["vectors"])[:n_ref], refs),
+                    n_engine,
+                )
+            )
 
     lines = [
         "# Batch engine benchmark" + (" (quick mode)" if quick else ""),

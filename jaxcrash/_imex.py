@@ -235,8 +235,10 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
       and marked dead.
     - `unroll_stages`: write the stages out (faster to run) instead of looping over them
       (faster to compile).
-    - `rate_tolerance`, `rate_rows`: `(rtol, atol)` to which the rates dy/dt of the state rows
-      `rate_rows` are held as well (see `_with_rate_error`), or None.
+    - `rate_tolerance`, `rate_rows`, `rate_factor`: the rates dy/dt of the state rows
+      `rate_rows` are held as well to `rate_factor` times the tolerances
+      `rate_tolerance = (rtol, atol)` (those of the step-size controller), see
+      `_with_rate_error`; None turns this off.
     """
 
     pattern: SparsityPattern
@@ -245,6 +247,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     unroll_stages: bool = eqx.field(static=True, default=False)
     rate_tolerance: tuple[float, float] | None = eqx.field(static=True, default=None)
     rate_rows: tuple[int, ...] = eqx.field(static=True, default=())
+    rate_factor: float = eqx.field(static=True, default=1.0)
 
     term_structure: ClassVar = dfx.AbstractTerm
 
@@ -339,9 +342,10 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     def _with_rate_error(self, jac, lu, y0, y1, f0, f1, y_error):
         """Make the error estimate of the rows `rate_rows` also answer for their rates.
 
-        A rate's error is (J e)_i (e: the state's error estimate). Where, relative to the
-        tolerance `rate_tolerance = (rtol, atol)` on the rates, it exceeds the state's own
-        relative error, the state's error is replaced by (J e)_i rescaled to the state's units.
+        A rate's error is (J e)_i, with e the state's error estimate filtered through
+        (I - h gamma J)^-1 (so that stiff components are not overstated). Where, relative to
+        `rate_factor` times the tolerances on the rates, it exceeds the state's own relative
+        error, the state's error is replaced by it, rescaled to the state's units.
         Needed where a rate is an observable: a deceleration's stiff part (the fast damped
         links) is a large multiple of a small velocity difference, so velocities accurate to
         the tolerance can leave decelerations far less accurate in a fast transient.
@@ -353,7 +357,8 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         rate_err = self._implicit_part(jac, filtered)[rows]
         err = y_error[rows]
         scale_y = atol + rtol * jnp.maximum(jnp.abs(y0[rows]), jnp.abs(y1[rows]))
-        scale_f = atol + rtol * jnp.maximum(jnp.abs(f0[rows]), jnp.abs(f1[rows]))
+        rates = jnp.maximum(jnp.abs(f0[rows]), jnp.abs(f1[rows]))
+        scale_f = self.rate_factor * (atol + rtol * rates)
         worse = jnp.abs(rate_err) * scale_y > jnp.abs(err) * scale_f
         return y_error.at[rows].set(jnp.where(worse, rate_err * (scale_y / scale_f), err))
 

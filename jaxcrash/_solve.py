@@ -65,10 +65,11 @@ class SolverSettings(eqx.Module):
       (default): the batch is spread evenly over the local devices in ensembles of at most
       8,192 lanes (fastest). An explicit size fixes the ensembles, so results do not depend on
       the number of devices. Larger batches run ensemble after ensemble: memory stays bounded.
-    - `control_decelerations`: hold the decelerations (the velocities' rates) to the tolerances
-      as well as the state (default True). Without it the default solver takes 3-4x fewer
-      steps, but a deceleration peak that falls in the fast transient right after impact (M2's,
-      at about 0.3 ms) can be off by a few 1e-4.
+    - `deceleration_tolerance`: the decelerations (the velocities' rates) are also held to this
+      multiple of `rtol`/`atol` (default 1); None: only the state is. Without it a
+      deceleration peak in the fast transient right after impact (M2's, at about 0.3 ms) can
+      be off by a few 1e-4; at 1 the default solver takes about 3x the steps, at 10 about 1.5x
+      with peak errors still near 3e-5 (see `benchmarks/README.md`).
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
@@ -81,7 +82,7 @@ class SolverSettings(eqx.Module):
     dt0: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=20_000)
     chunk_size: int | None = eqx.field(static=True, default=None)
-    control_decelerations: bool = eqx.field(static=True, default=True)
+    deceleration_tolerance: float | None = eqx.field(static=True, default=1.0)
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
 
     def __check_init__(self):
@@ -89,8 +90,10 @@ class SolverSettings(eqx.Module):
             isinstance(self.chunk_size, int) and self.chunk_size >= 1
         ):
             raise ValueError(f"chunk_size {self.chunk_size!r} is invalid: must be an integer >= 1")
-        for name in ("rtol", "atol", "dt0"):
+        for name in ("rtol", "atol", "dt0", "deceleration_tolerance"):
             value = getattr(self, name)
+            if value is None and name == "deceleration_tolerance":
+                continue
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} {value!r} is invalid: must be finite and > 0")
 
@@ -129,7 +132,8 @@ class SolverSettings(eqx.Module):
             jacobian_pattern(type(model)),
             method=self.method,
             unroll_stages=lanes > 64,
-            rate_tolerance=(self.rtol, self.atol) if self.control_decelerations else None,
+            rate_tolerance=None if self.deceleration_tolerance is None else (self.rtol, self.atol),
+            rate_factor=self.deceleration_tolerance or 1.0,
             rate_rows=(4, 5, 6, 7),  # the velocities: their rates are the decelerations
         )
 
