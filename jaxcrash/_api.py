@@ -76,7 +76,7 @@ def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
     lane_model, shared_model = eqx.partition(model, is_lane_leaf)
     lane_inputs = (lane_model, speed, voltage)
     shared = (shared_model, extra, settings, preenergised)
-    result = run_in_chunks(chunk_fn, lane_inputs, shared, lanes, settings)
+    result = run_in_chunks(chunk_fn, lane_inputs, shared, lanes, settings, (speed, voltage))
     if not shape:
         result = jax.tree.map(lambda leaf: leaf[0], result)
     return result

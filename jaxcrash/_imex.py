@@ -112,18 +112,34 @@ def _interpolation(coeffs):
     return build
 
 
+def _colour(nz: np.ndarray, columns) -> tuple[tuple[int, ...], ...]:
+    """Greedy colouring of `columns` into groups whose row sets are disjoint."""
+    colours: list[list[int]] = []
+    for j in columns:
+        for group in colours:
+            if not any((nz[:, j] & nz[:, k]).any() for k in group):
+                group.append(j)
+                break
+        else:
+            colours.append([j])
+    return tuple(tuple(g) for g in colours)
+
+
 class SparsityPattern(eqx.Module):
     """Static structure of the implicit block: which entries of d f[:n]/d y[:n] may be non-zero,
-    the column colouring used to evaluate them with few JVPs, and the fill-in of the LU factors
-    of I - h gamma J (symbolic elimination in the natural order, no pivoting).
+    which columns do not depend on the state (linear terms: evaluated once per solve), the
+    column colourings used to evaluate the others every step (`colours`) and the constant ones
+    once (`constant_colours`) with few JVPs, and the fill-in of the LU factors of
+    I - h gamma J (symbolic elimination in the natural order, no pivoting).
 
-    Build it with `SparsityPattern.of(jacobian)` from a Jacobian evaluated at a generic point
-    (random state and parameters: a structural zero is then zero, everything else is not);
-    `SparsityPattern.dense(n)` assumes nothing.
+    Build it with `SparsityPattern.of(jacobian, constant_columns)` from a Jacobian evaluated at
+    a generic point (random state and parameters: a structural zero is then zero, everything
+    else is not); `SparsityPattern.dense(n)` assumes nothing.
     """
 
     nonzero: tuple[tuple[bool, ...], ...] = eqx.field(static=True)
     colours: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    constant_colours: tuple[tuple[int, ...], ...] = eqx.field(static=True)
     factor: tuple[tuple[bool, ...], ...] = eqx.field(static=True)
 
     @property
@@ -131,45 +147,43 @@ class SparsityPattern(eqx.Module):
         return len(self.nonzero)
 
     @classmethod
-    def of(cls, jacobian) -> SparsityPattern:
+    def of(cls, jacobian, constant_columns=()) -> SparsityPattern:
         nz = np.asarray(jacobian) != 0
         n = nz.shape[0]
-        colours: list[list[int]] = []
-        for j in range(n):  # greedy colouring of columns with disjoint row sets
-            for group in colours:
-                if not any((nz[:, j] & nz[:, k]).any() for k in group):
-                    group.append(j)
-                    break
-            else:
-                colours.append([j])
+        constant = [j for j in range(n) if j in set(constant_columns)]
+        variable = [j for j in range(n) if j not in set(constant_columns)]
         fill = nz | np.eye(n, dtype=bool)
         for k in range(n):
             for i in range(k + 1, n):
                 if fill[i, k]:
                     fill[i, k + 1 :] |= fill[k, k + 1 :]
         as_tuple = lambda a: tuple(tuple(bool(x) for x in row) for row in a)
-        return cls(as_tuple(nz), tuple(tuple(g) for g in colours), as_tuple(fill))
+        return cls(as_tuple(nz), _colour(nz, variable), _colour(nz, constant), as_tuple(fill))
 
     @classmethod
     def dense(cls, n: int) -> SparsityPattern:
         return cls.of(np.ones((n, n)))
 
 
-def lane_jacobian(fn, y, pattern: SparsityPattern) -> dict:
+def lane_jacobian(fn, y, pattern: SparsityPattern, colours=None) -> dict:
     """The non-zero entries {(i, j): (N,)} of d fn(y)[:n] / d y[:n] for every lane of `y`
-    (shape (n_state, N), lanes independent), by forward-mode AD: one JVP per column colour,
-    each along "unit vector in every column of the colour, in every lane"."""
+    (shape (n_state, N), lanes independent) in the columns of `colours` (default: the
+    state-dependent ones, `pattern.colours`), by forward-mode AD: one JVP per colour, each
+    along "unit vector in every column of the colour, in every lane"."""
     n = pattern.n
-    directions = np.zeros((len(pattern.colours),) + y.shape[:1] + (1,))
-    for c, group in enumerate(pattern.colours):
+    colours = pattern.colours if colours is None else colours
+    if not colours:
+        return {}
+    directions = np.zeros((len(colours),) + y.shape[:1] + (1,))
+    for c, group in enumerate(colours):
         directions[c, list(group)] = 1.0
     directions = jnp.broadcast_to(jnp.asarray(directions, y.dtype), (len(directions),) + y.shape)
     columns = jax.vmap(lambda d: jax.jvp(lambda yy: fn(yy)[:n], (y,), (d,))[1])(directions)
-    colour_of = {j: c for c, group in enumerate(pattern.colours) for j in group}
+    colour_of = {j: c for c, group in enumerate(colours) for j in group}
     return {
         (i, j): columns[colour_of[j], i]
         for i in range(n)
-        for j in range(n)
+        for j in colour_of
         if pattern.nonzero[i][j]
     }
 
@@ -262,16 +276,17 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     def order(self, terms):
         return _ORDERS[self.method]
 
-    def _jacobian(self, terms, t, y, args):
+    def _jacobian(self, terms, t, y, args, colours=None):
         def fn(yy):
             return terms.vf(t, yy, args)
 
-        return jax.lax.stop_gradient(lane_jacobian(fn, y, self.pattern))
+        return jax.lax.stop_gradient(lane_jacobian(fn, y, self.pattern, colours))
 
     def init(self, terms, t0, t1, y0, args):
         f0 = terms.vf(t0, y0, args)
         alive = jnp.ones(y0.shape[-1], dtype=bool)
-        return f0, alive
+        constant = self._jacobian(terms, t0, y0, args, self.pattern.constant_colours)
+        return f0, alive, constant
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
@@ -365,9 +380,9 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         tab = _tableau(self.method)
         pattern = self.pattern
-        f0, alive = solver_state
+        f0, alive, constant = solver_state
         f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: f0)
-        jac = self._jacobian(terms, t0, y0, args)
+        jac = {**constant, **self._jacobian(terms, t0, y0, args)}
         h = t1 - t0
         hg = h * tab.gamma
         lu = lu_factor(jac, hg, pattern)
@@ -392,4 +407,4 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         f1 = jnp.where(ok, f1, f0)
         y_error = jnp.where(ok, y_error, jnp.where(alive, jnp.inf, 0.0))
         dense_info = {"y0": y0, "y1": y1, "k": h * jnp.stack(list(stages_f))}
-        return y1, y_error, dense_info, (f1, alive), dfx.RESULTS.successful
+        return y1, y_error, dense_info, (f1, alive, constant), dfx.RESULTS.successful

@@ -38,46 +38,40 @@ class TrackedMaxima(eqx.Module):
     invariant_drift: jax.Array
 
 
-def _safe_divide(num, den):
-    ok = den != 0
-    return jnp.where(ok, num / jnp.where(ok, den, 1.0), jnp.inf)
-
-
 def hermite_maximum(t0, t1, p0, d0, p1, d1):
     """Maximum over [t0, t1] of the cubic Hermite interpolant of values p and slopes d.
 
     Elementwise over the trailing arrays. Returns (value, time). Candidates are both ends and
-    the real critical points inside the interval; gradients are finite everywhere.
+    the cubic's local maximum where it lies inside the interval (the other critical point is a
+    minimum); gradients are finite everywhere.
     """
     h = t1 - t0
     hd0, hd1 = h * d0, h * d1
     # p(s) = p0 + s hd0 + s^2 c2 + s^3 c3 on s in [0, 1]; p'(s) = a s^2 + b s + c.
     c2 = 3.0 * (p1 - p0) - 2.0 * hd0 - hd1
     c3 = 2.0 * (p0 - p1) + hd0 + hd1
-    a, b, c = 3.0 * c3, 2.0 * c2, hd0
-    disc = b * b - 4.0 * a * c
-    root = jnp.sqrt(jnp.where(disc > 0, disc, 0.0))
-    q = -0.5 * (b + jnp.where(b >= 0, root, -root))
-    s_a = _safe_divide(q, a)
-    s_b = _safe_divide(c, q)
 
     def at(s):
         return p0 + s * (hd0 + s * (c2 + s * c3))
 
-    # Running comparison of the candidates (ends first, then the critical points inside);
-    # elementwise selects vectorise better than stacking and gathering.
-    value, s_best = p0, jnp.zeros_like(p0)
-    value, s_best = jnp.where(p1 > value, p1, value), jnp.where(p1 > value, 1.0, s_best)
-    for s in (s_a, s_b):
-        inside = (disc >= 0) & (s > 0) & (s < 1)
-        s = jnp.where(inside, s, 0.0)
-        candidate = at(s)
-        better = inside & (candidate > value)
-        value, s_best = (
-            jnp.where(better, candidate, value),
-            jnp.where(better, s, s_best),
-        )
-    return value, t0 + h * s_best
+    # The local maximum is the root of p' where p'' = 2 a s + b = -sqrt(disc) < 0:
+    # s = (-b - r) / (2 a) = 2 c / (r - b), r = sqrt(disc), taking whichever form has no
+    # cancellation. One square root and one division, each used once: XLA then fuses the
+    # whole location into one loop over the elements (this step is memory-bound otherwise).
+    a, b, c = 3.0 * c3, 2.0 * c2, hd0
+    disc = b * b - 4.0 * a * c
+    w = jnp.sqrt(jnp.where(disc > 0, disc, 0.0)) + jnp.abs(b)  # r + |b|
+    negative_b = b < 0
+    num = jnp.where(negative_b, 2.0 * c, -w)
+    den = jnp.where(negative_b, w, 2.0 * a)
+    s = num / jnp.where(den != 0, den, 1.0)
+    inside = (disc >= 0) & (den != 0) & (s > 0) & (s < 1)
+    s = jnp.where(inside, s, 0.0)
+    candidate = at(s)
+    s_best = jnp.where(p1 > p0, 1.0, 0.0)
+    s_best = jnp.where(inside & (candidate > jnp.maximum(p0, p1)), s, s_best)
+    s_best = jax.lax.optimization_barrier(s_best)
+    return at(s_best), t0 + h * s_best
 
 
 class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
@@ -151,14 +145,25 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         # Materialise the observables once: otherwise XLA may fuse their evaluation into each
         # of the many uses in the Hermite maximum and recompute it there.
         q1, dq1 = jax.lax.optimization_barrier((q1, dq1))
-        value, time = hermite_maximum(t0, t1, tracked.previous, tracked.previous_rate, q1, dq1)
-        better = value > tracked.value
+
+        # Row by row: each row's intermediates then stay in cache (over all rows at once, the
+        # location is memory-bound on the materialised (Q, N) intermediates).
+        def update(rows):
+            p0, d0, p1, d1, old_value, old_time = rows
+            value, time = hermite_maximum(t0, t1, p0, d0, p1, d1)
+            better = value > old_value
+            return jnp.where(better, value, old_value), jnp.where(better, time, old_time)
+
+        value, time = jax.lax.map(
+            update,
+            (tracked.previous, tracked.previous_rate, q1, dq1, tracked.value, tracked.time),
+        )
         drift = jnp.abs(self.invariant(t1, y1, args) - tracked.invariant_start)
         tracked = TrackedMaxima(
             previous=q1,
             previous_rate=dq1,
-            value=jnp.where(better, value, tracked.value),
-            time=jnp.where(better, time, tracked.time),
+            value=value,
+            time=time,
             invariant_start=tracked.invariant_start,
             invariant_drift=jnp.maximum(tracked.invariant_drift, drift),
         )

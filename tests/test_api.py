@@ -147,8 +147,12 @@ def test_gradients_match_finite_differences():
             group, field = name.split(".")
             ad = getattr(getattr(grad_model, group), field)
         fd = (plus - minus) / (2 * h)
+        scale = np.abs(np.asarray(plus + minus)) / 2 / value  # metric / parameter
         for i, metric in enumerate(METRICS):
-            assert abs(float(ad[i]) - float(fd[i])) <= 2e-4 * abs(float(fd[i])), (
+            # relative to the derivative, or to the metric's own scale where the metric hardly
+            # depends on the parameter (elasticity below 1e-6: the differences are noise there)
+            bound = 2e-4 * abs(float(fd[i])) + 1e-6 * scale[i]
+            assert abs(float(ad[i]) - float(fd[i])) <= bound, (
                 metric, name, float(ad[i]), float(fd[i]))
 
 
@@ -229,10 +233,28 @@ def test_an_implicit_solver_can_be_selected():
 def test_chunk_layout_is_balanced_and_explicit_sizes_are_kept():
     from jaxcrash._solve import chunk_layout
 
-    assert chunk_layout(20_000, None, 2) == (5_000, 2)  # 4 equal ensembles, 2 per device
-    assert chunk_layout(20_000, None, 1) == (6_667, 1)
+    assert chunk_layout(20_000, None, 2) == (3_334, 2)  # 6 equal ensembles, 3 per device
+    assert chunk_layout(20_000, None, 1) == (4_000, 1)
     assert chunk_layout(1, None, 2) == (1, 1)
     assert chunk_layout(5, 2, 4) == (2, 3)  # explicit size: 3 ensembles, one device each
+
+
+def test_automatic_ensembles_group_similar_lanes_and_keep_the_order(monkeypatch):
+    """Automatic ensembles take the lanes sorted by voltage (then speed); results come back in
+    the caller's order."""
+    from jaxcrash import _solve
+
+    model = jc.ProposedModel()
+    speeds = np.array([90.0, 25.0, 56.0, 40.0, 70.0]) * KMH
+    volts = np.array([2.5, 0.0, 1.2, 2.4, 0.1])
+    monkeypatch.setattr(_solve, "MAX_AUTO_CHUNK", 2)  # 3 ensembles: {0.0, 0.1} {1.2, 2.4} {2.5}
+    batch = jc.peaks(model, speeds, volts)
+    for i in range(5):
+        one = jc.peaks(model, speeds[i], volts[i])
+        np.testing.assert_allclose(batch.deceleration_ms2[i], one.deceleration_ms2, rtol=1e-4)
+        np.testing.assert_allclose(batch.force_N["mr"][i], one.force_N["mr"], rtol=1e-4)
+    order = _solve._similarity_order((speeds, volts), 5)
+    np.testing.assert_array_equal(order, [1, 4, 2, 3, 0])
 
 
 def test_ensembles_are_independent_and_padding_changes_nothing():
