@@ -1,17 +1,20 @@
 """jaxcrash: a differentiable, batched simulator of a vehicle frontal crash into a rigid barrier
 with a four-stage energy absorption system built around a magnetorheological (MR) absorber.
 
-SI units throughout (m, s, kg, N, J, V; speeds in m/s). Importing jaxcrash turns on JAX's 64-bit
-mode (`jax_enable_x64`), because the model's peaks are only trustworthy in float64; set the
-environment variable `JAXCRASH_X64=0` before importing to leave JAX's setting alone.
+SI units throughout (m, s, kg, N, J, V; speeds in m/s). Importing jaxcrash configures JAX
+(`jaxcrash._runtime`): 64-bit mode (`JAXCRASH_X64=0` to opt out), one host device per CPU core
+(`JAXCRASH_HOST_DEVICES=1` to opt out) and a persistent compilation cache in the user's cache
+directory (`JAXCRASH_CACHE=0` to opt out).
 """
 
-import os as _os
+from . import _runtime
+
+_runtime.configure_host_devices()  # before JAX starts its backends
 
 import jax as _jax
 
-if _os.environ.get("JAXCRASH_X64", "1") != "0":
-    _jax.config.update("jax_enable_x64", True)
+_runtime.configure_precision(_jax)
+_runtime.configure_compilation_cache(_jax)
 
 from ._api import SimulationError as SimulationError
 from ._api import peaks as peaks
