@@ -236,6 +236,25 @@ def lu_solve(lu: dict, b: list, pattern: SparsityPattern) -> list:
     return x
 
 
+def dense_lu_factor(entries: dict, scale, pattern: SparsityPattern):
+    """LU factors (LAPACK, partial pivoting) of I - scale * J for every lane, as one batched
+    (N, n, n) factorisation: slower to run than `lu_factor` for thousands of lanes, much
+    faster to compile (for single scenarios and small batches)."""
+    n = pattern.n
+    some = next(iter(entries.values()))
+    zero = jnp.zeros_like(some)
+    rows = [jnp.stack([entries.get((i, j), zero) for j in range(n)], axis=-1) for i in range(n)]
+    jac = jnp.stack(rows, axis=-2)  # (N, n, n)
+    matrix = jnp.eye(n, dtype=jac.dtype) - scale * jac
+    return jax.scipy.linalg.lu_factor(matrix)
+
+
+def dense_lu_solve(lu, b: list, pattern: SparsityPattern) -> list:
+    """Solve with the factors of `dense_lu_factor` for right-hand side rows `b`."""
+    x = jax.vmap(jax.scipy.linalg.lu_solve, in_axes=((0, 0), 0))(lu, jnp.stack(b, axis=-1))
+    return list(jnp.moveaxis(x, -1, 0))
+
+
 class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     """IMEX additive Runge-Kutta with a per-lane linear implicit part (see the module doc).
 
@@ -249,6 +268,9 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
       and marked dead.
     - `unroll_stages`: write the stages out (faster to run) instead of looping over them
       (faster to compile).
+    - `dense_factor`: factor I - h gamma J with one batched LAPACK LU per step instead of the
+      sparse elimination written out entry by entry (much faster to compile, slower to run
+      for large ensembles).
     - `rate_tolerance`, `rate_rows`, `rate_factor`: the rates dy/dt of the state rows
       `rate_rows` are held as well to `rate_factor` times the tolerances
       `rate_tolerance = (rtol, atol)` (those of the step-size controller), see
@@ -259,6 +281,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     method: str = eqx.field(static=True, default="kencarp4")
     min_step: float = eqx.field(static=True, default=1e-9)
     unroll_stages: bool = eqx.field(static=True, default=False)
+    dense_factor: bool = eqx.field(static=True, default=False)
     rate_tolerance: tuple[float, float] | None = eqx.field(static=True, default=None)
     rate_rows: tuple[int, ...] = eqx.field(static=True, default=())
     rate_factor: float = eqx.field(static=True, default=1.0)
@@ -299,6 +322,9 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         """dy/dt at the end of the last step (kept for the next step's first stage)."""
         return solver_state[0]
 
+    def _solve(self, lu, rhs: list) -> list:
+        return (dense_lu_solve if self.dense_factor else lu_solve)(lu, rhs, self.pattern)
+
     def _implicit_part(self, jac, y_top):
         """J y on the implicit rows, from the sparse entries."""
         rows = []
@@ -309,7 +335,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
 
     def _stage(self, terms, t, h, y0, args, lu, rhs_top, rhs_bottom):
         tab = _tableau(self.method)
-        top = jnp.stack(lu_solve(lu, list(rhs_top), self.pattern))
+        top = jnp.stack(self._solve(lu, list(rhs_top)))
         k = (top - rhs_top) / (h * tab.gamma)
         return terms.vf(t, jnp.concatenate([top, rhs_bottom]), args), k
 
@@ -368,7 +394,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         rtol, atol = self.rate_tolerance
         rows = np.asarray(self.rate_rows)
         n = self.pattern.n
-        filtered = jnp.stack(lu_solve(lu, list(y_error[:n]), self.pattern))
+        filtered = jnp.stack(self._solve(lu, list(y_error[:n])))
         rate_err = self._implicit_part(jac, filtered)[rows]
         err = y_error[rows]
         scale_y = atol + rtol * jnp.maximum(jnp.abs(y0[rows]), jnp.abs(y1[rows]))
@@ -385,7 +411,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         jac = {**constant, **self._jacobian(terms, t0, y0, args)}
         h = t1 - t0
         hg = h * tab.gamma
-        lu = lu_factor(jac, hg, pattern)
+        lu = (dense_lu_factor if self.dense_factor else lu_factor)(jac, hg, pattern)
 
         if self.unroll_stages:
             stages_f = self._stages_unrolled(terms, t0, h, y0, args, f0, jac, lu)

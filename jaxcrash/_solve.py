@@ -22,6 +22,7 @@ Failures never raise inside the solve: each lane gets a status code
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 
@@ -63,13 +64,17 @@ class SolverSettings(eqx.Module):
     - `chunk_size`: lanes per ensemble solve (the lanes of one ensemble share step sizes, so a
       lane's result depends, at the level of the tolerances, on its companions). None
       (default): the batch is spread evenly over the local devices in ensembles of at most
-      4,096 lanes, similar lanes (by voltage, then speed) together (fastest). An explicit size fixes the ensembles, so results do not depend on
-      the number of devices. Larger batches run ensemble after ensemble: memory stays bounded.
+      4,096 lanes, similar lanes (by voltage, then speed) together (fastest). An explicit
+      size fixes the ensembles, so results do not depend on the number of devices. Larger
+      batches run ensemble after ensemble: memory stays bounded.
     - `deceleration_tolerance`: the decelerations (the velocities' rates) are also held to this
-      multiple of `rtol`/`atol` (default 1); None: only the state is. Without it a
+      multiple of `rtol`/`atol` (default 10); None: only the state is. Without it a
       deceleration peak in the fast transient right after impact (M2's, at about 0.3 ms) can
-      be off by a few 1e-4; at 1 the default solver takes about 3x the steps, at 10 about 1.5x
-      with peak errors still near 3e-5 (see `benchmarks/README.md`).
+      be off by a few 1e-4 in the base model. Single scenarios at rtol 1e-6, worst peak error
+      against scipy Radau at rtol 1e-11 (both models, 20-100 km/h, 0 and 2.5 V): 1 gives
+      about 1e-5 for twice the steps of 10; 10 gives 6e-5; 30 gives 9e-5
+      (`benchmarks/README.md`). Lanes of a larger ensemble share smaller steps and are more
+      accurate.
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
@@ -82,7 +87,7 @@ class SolverSettings(eqx.Module):
     dt0: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=20_000)
     chunk_size: int | None = eqx.field(static=True, default=None)
-    deceleration_tolerance: float | None = eqx.field(static=True, default=1.0)
+    deceleration_tolerance: float | None = eqx.field(static=True, default=10.0)
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
 
     def __check_init__(self):
@@ -127,11 +132,13 @@ class SolverSettings(eqx.Module):
                 )
             return solver
         # Small ensembles (single scenarios) are dominated by compile time, large ones by run
-        # time: loop over the stages in the former, unroll them in the latter.
+        # time: loop over the stages and use a LAPACK LU in the former, unroll the stages and
+        # the sparse LU in the latter.
         return LinearImplicitARK(
             jacobian_pattern(type(model)),
             method=self.method,
             unroll_stages=lanes > 64,
+            dense_factor=lanes <= 64,
             rate_tolerance=None if self.deceleration_tolerance is None else (self.rtol, self.atol),
             rate_factor=self.deceleration_tolerance or 1.0,
             rate_rows=(4, 5, 6, 7),  # the velocities: their rates are the decelerations
@@ -184,17 +191,22 @@ def jacobian_pattern(model_class) -> SparsityPattern:
     rng = np.random.default_rng(0)
     with jax.ensure_compile_time_eval():
         model = model_class()
-        changes = {
-            name: (abs(float(value)) or 1.0) * rng.uniform(0.5, 2.0)
-            for name, value in model.params().items()
-        }
-        model = model.with_params(changes)
         n = model.n_dynamic
         voltage = 0.5 * sum(model.voltage_range or (0.0, 1.0))
-        states = jnp.asarray(rng.normal(size=(8, model.state_size)))
-        jacs = np.asarray(
-            jax.vmap(jax.jacfwd(lambda yy: model.vector_field(0.0, yy, voltage)))(states)
-        )[:, :n, :n]
+        leaves, treedef = jax.tree.flatten(model)
+        factors = [rng.uniform(0.5, 2.0) for _ in leaves]
+        states = rng.normal(size=(8, model.state_size))
+
+        @jax.jit  # one compile, not one per operation
+        def jacobians(states):
+            scaled = [
+                jnp.where(leaf == 0, 1.0, leaf) * f if eqx.is_inexact_array(leaf) else leaf
+                for leaf, f in zip(leaves, factors, strict=True)
+            ]
+            m = jax.tree.unflatten(treedef, scaled)
+            return jax.vmap(jax.jacfwd(lambda yy: m.vector_field(0.0, yy, voltage)))(states)
+
+        jacs = np.asarray(jacobians(states))[:, :n, :n]
         constant = [j for j in range(n) if np.all(jacs[:, :, j] == jacs[0, :, j])]
         return SparsityPattern.of(jacs[0], constant)
 
@@ -292,11 +304,36 @@ def is_lane_leaf(leaf) -> bool:
     return eqx.is_array(leaf) and leaf.ndim >= 1
 
 
+@contextlib.contextmanager
+def _checks_without_callbacks():
+    """Trace with Equinox's runtime checks giving NaN instead of raising through a host
+    callback: an executable with a host callback cannot be stored in JAX's persistent
+    compilation cache, and the engine reports every failure through the lanes' status codes
+    (a NaN from a failed check is flagged as a non-finite lane). Private to equinox (its
+    `EQX_ON_ERROR` setting, read when a check is traced); a user's explicit setting other than
+    the default "raise" is kept."""
+    from equinox import _errors
+
+    previous = getattr(_errors, "EQX_ON_ERROR", None)
+    if previous == "raise":
+        _errors.EQX_ON_ERROR = "nan"
+    try:
+        yield
+    finally:
+        if previous is not None:
+            _errors.EQX_ON_ERROR = previous
+
+
 @eqx.filter_jit
 def _run_chunk(chunk_fn, devices, lane_inputs, shared):
     """One chunk through `chunk_fn(lane_inputs, shared)`, split across `devices` when there are
     several: every device integrates its share of the lanes as its own ensemble, with its own
     step sizes and no communication."""
+    with _checks_without_callbacks():
+        return _run_chunk_traced(chunk_fn, devices, lane_inputs, shared)
+
+
+def _run_chunk_traced(chunk_fn, devices, lane_inputs, shared):
     if len(devices) == 1:
         return chunk_fn(lane_inputs, shared)
     shared_arrays, shared_static = eqx.partition(shared, eqx.is_array)
@@ -378,12 +415,19 @@ def run_in_chunks(
         index = np.concatenate(
             [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in group]
         )
-        chunk = jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)  # noqa: B023
+        whole = len(index) == lanes and np.array_equal(index, np.arange(lanes))
+        chunk = (
+            lane_inputs
+            if whole  # no gather: every operation outside the solve is compiled on its own
+            else jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)  # noqa: B023
+        )
         out = _run_chunk(chunk_fn, devices[: len(group)], chunk, shared)
         keep = np.concatenate(
             [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
         )
-        outputs.append(jax.tree.map(lambda leaf: leaf[keep], out))  # noqa: B023
+        if not whole:
+            out = jax.tree.map(lambda leaf: leaf[keep], out)  # noqa: B023
+        outputs.append(out)
     if len(outputs) == 1:
         return outputs[0]
     return jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *outputs)

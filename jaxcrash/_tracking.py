@@ -38,26 +38,23 @@ class TrackedMaxima(eqx.Module):
     invariant_drift: jax.Array
 
 
-def hermite_maximum(t0, t1, p0, d0, p1, d1):
-    """Maximum over [t0, t1] of the cubic Hermite interpolant of values p and slopes d.
-
-    Elementwise over the trailing arrays. Returns (value, time). Candidates are both ends and
-    the cubic's local maximum where it lies inside the interval (the other critical point is a
-    minimum); gradients are finite everywhere.
-    """
-    h = t1 - t0
+def _cubic(h, p0, d0, p1, d1):
+    """Coefficients of the Hermite cubic p(s) = p0 + s hd0 + s^2 c2 + s^3 c3, s in [0, 1]."""
     hd0, hd1 = h * d0, h * d1
-    # p(s) = p0 + s hd0 + s^2 c2 + s^3 c3 on s in [0, 1]; p'(s) = a s^2 + b s + c.
     c2 = 3.0 * (p1 - p0) - 2.0 * hd0 - hd1
     c3 = 2.0 * (p0 - p1) + hd0 + hd1
+    return hd0, c2, c3
 
-    def at(s):
-        return p0 + s * (hd0 + s * (c2 + s * c3))
 
-    # The local maximum is the root of p' where p'' = 2 a s + b = -sqrt(disc) < 0:
+def hermite_location(h, p0, d0, p1, d1):
+    """Where in [0, 1] (as a fraction of the step h) the Hermite cubic is largest: an end, or
+    its local maximum where that lies inside (the other critical point is a minimum).
+    Elementwise; not meant to be differentiated (see `hermite_maximum`)."""
+    hd0, c2, c3 = _cubic(h, p0, d0, p1, d1)
+    # p'(s) = a s^2 + b s + c; the local maximum is its root where p'' = 2 a s + b < 0:
     # s = (-b - r) / (2 a) = 2 c / (r - b), r = sqrt(disc), taking whichever form has no
-    # cancellation. One square root and one division, each used once: XLA then fuses the
-    # whole location into one loop over the elements (this step is memory-bound otherwise).
+    # cancellation. One square root and one division, each used once, so that XLA fuses the
+    # whole location into one loop over the elements.
     a, b, c = 3.0 * c3, 2.0 * c2, hd0
     disc = b * b - 4.0 * a * c
     w = jnp.sqrt(jnp.where(disc > 0, disc, 0.0)) + jnp.abs(b)  # r + |b|
@@ -67,11 +64,31 @@ def hermite_maximum(t0, t1, p0, d0, p1, d1):
     s = num / jnp.where(den != 0, den, 1.0)
     inside = (disc >= 0) & (den != 0) & (s > 0) & (s < 1)
     s = jnp.where(inside, s, 0.0)
-    candidate = at(s)
+    candidate = p0 + s * (hd0 + s * (c2 + s * c3))
     s_best = jnp.where(p1 > p0, 1.0, 0.0)
-    s_best = jnp.where(inside & (candidate > jnp.maximum(p0, p1)), s, s_best)
-    s_best = jax.lax.optimization_barrier(s_best)
-    return at(s_best), t0 + h * s_best
+    return jnp.where(inside & (candidate > jnp.maximum(p0, p1)), s, s_best)
+
+
+def hermite_maximum(t0, t1, p0, d0, p1, d1, locate=hermite_location):
+    """Maximum over [t0, t1] of the cubic Hermite interpolant of values p and slopes d.
+
+    Elementwise over the trailing arrays. Returns (value, time). `locate(h, p0, d0, p1, d1)`
+    finds where the maximum is (default `hermite_location`; the tracker passes a row-by-row
+    version of it).
+
+    Derivatives are exact and cheap: the location is found without differentiating; the
+    value's derivative at an interior maximum needs none (p'(s) = 0 there), and the time's is
+    the implicit-function derivative of the root, ds = -dp'(s) / p''(s).
+    """
+    h = t1 - t0
+    s = jax.lax.stop_gradient(locate(*jax.lax.stop_gradient((h, p0, d0, p1, d1))))
+    hd0, c2, c3 = _cubic(h, p0, d0, p1, d1)
+    value = p0 + s * (hd0 + s * (c2 + s * c3))
+    slope = hd0 + s * (2.0 * c2 + 3.0 * c3 * s)  # p'(s): zero at an interior maximum
+    curvature = jax.lax.stop_gradient(2.0 * c2 + 6.0 * c3 * s)
+    interior = (s > 0) & (s < 1) & (curvature < 0)
+    shift = (slope - jax.lax.stop_gradient(slope)) / jnp.where(interior, curvature, 1.0)
+    return value, t0 + h * (s - jnp.where(interior, shift, 0.0))
 
 
 class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
@@ -146,24 +163,21 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         # of the many uses in the Hermite maximum and recompute it there.
         q1, dq1 = jax.lax.optimization_barrier((q1, dq1))
 
-        # Row by row: each row's intermediates then stay in cache (over all rows at once, the
-        # location is memory-bound on the materialised (Q, N) intermediates).
-        def update(rows):
-            p0, d0, p1, d1, old_value, old_time = rows
-            value, time = hermite_maximum(t0, t1, p0, d0, p1, d1)
-            better = value > old_value
-            return jnp.where(better, value, old_value), jnp.where(better, time, old_time)
+        # Located row by row: each row's intermediates then stay in cache (over all rows at
+        # once, the location is memory-bound on the materialised (Q, N) intermediates).
+        def locate(h, p0, d0, p1, d1):
+            return jax.lax.map(lambda rows: hermite_location(h, *rows), (p0, d0, p1, d1))
 
-        value, time = jax.lax.map(
-            update,
-            (tracked.previous, tracked.previous_rate, q1, dq1, tracked.value, tracked.time),
+        value, time = hermite_maximum(
+            t0, t1, tracked.previous, tracked.previous_rate, q1, dq1, locate=locate
         )
+        better = value > tracked.value
         drift = jnp.abs(self.invariant(t1, y1, args) - tracked.invariant_start)
         tracked = TrackedMaxima(
             previous=q1,
             previous_rate=dq1,
-            value=value,
-            time=time,
+            value=jnp.where(better, value, tracked.value),
+            time=jnp.where(better, time, tracked.time),
             invariant_start=tracked.invariant_start,
             invariant_drift=jnp.maximum(tracked.invariant_drift, drift),
         )

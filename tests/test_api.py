@@ -78,11 +78,16 @@ def test_jit_and_no_jit_agree():
 
 @pytest.mark.parametrize("model", [jc.BaseModel(), jc.ProposedModel()], ids=["base", "proposed"])
 def test_energy_balance(model):
+    """The energy balance closes to the integration error: a few 1e-6 of the initial kinetic
+    energy at the default tolerances, and 100 times better at 100 times tighter ones."""
     speeds = np.array([20.0, 56.0, 100.0]) * KMH
     p = jc.peaks(model, speeds, 2.5)
-    assert np.all(np.asarray(p.energy_balance_residual) < 1e-6)
+    assert np.all(np.asarray(p.energy_balance_residual) < 5e-6)
+    tight = jc.SolverSettings(rtol=1e-8, atol=1e-10)
+    p = jc.peaks(model, speeds, 2.5, settings=tight)
+    assert np.all(np.asarray(p.energy_balance_residual) < 5e-8)
     traj = jc.simulate(model, speeds, 2.5, n_points=301)
-    assert np.all(np.asarray(traj.energy_balance_residual) < 1e-6)
+    assert np.all(np.asarray(traj.energy_balance_residual) < 5e-6)
     ke0 = 0.5 * np.sum(np.asarray(model.masses())) * np.asarray(speeds) ** 2
     np.testing.assert_allclose(traj.initial_kinetic_energy_J, ke0, rtol=1e-14)
 
@@ -263,10 +268,22 @@ def test_ensembles_are_independent_and_padding_changes_nothing():
     model = jc.ProposedModel()
     speeds = np.array([25.0, 40.0, 56.0, 70.0, 90.0]) * KMH
     volts = np.array([0.0, 0.6, 1.2, 1.9, 2.5])
-    chunked = jc.peaks(model, speeds, volts, settings=jc.SolverSettings(chunk_size=2))
-    pair = jc.peaks(model, speeds[2:4], volts[2:4])
-    last = jc.peaks(model, speeds[4], volts[4])
+    settings = jc.SolverSettings(chunk_size=2)
+    chunked = jc.peaks(model, speeds, volts, settings=settings)
+    pair = jc.peaks(model, speeds[2:4], volts[2:4], settings=settings)
+    last = jc.peaks(model, speeds[4], volts[4], settings=settings)
     # Equal up to rounding (differently shaped arrays vectorise differently); a different
-    # ensemble would differ at the 1e-6 level of the tolerances.
-    _close(jax.tree.map(lambda a: a[2:4], chunked), pair, rtol=1e-9)
-    _close(jax.tree.map(lambda a: a[4], chunked), last, rtol=1e-9)
+    # ensemble would differ at the 1e-7 level of the tolerances. The times of flat maxima
+    # amplify rounding to about its square root.
+    def split(p):
+        times = (p.displacement_time_s, p.deceleration_time_s)
+        values = eqx.tree_at(lambda q: (q.displacement_time_s, q.deceleration_time_s), p, (0, 0))
+        return values, times
+
+    for got, expected in (
+        (jax.tree.map(lambda a: a[2:4], chunked), pair),
+        (jax.tree.map(lambda a: a[4], chunked), last),
+    ):
+        (got_values, got_times), (exp_values, exp_times) = split(got), split(expected)
+        _close(got_values, exp_values, rtol=1e-9)
+        _close(got_times, exp_times, rtol=1e-6)

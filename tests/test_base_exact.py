@@ -5,22 +5,23 @@
   the small error of the velocity difference v1 - v2 by c1b / M2 ~ 1.1e4 1/s (the stiff bumper
   coupling), so the engine at its default rtol 1e-6 gives a ~ 1e-5 relative error there.
 - `jc.peaks` displacement (and deceleration) peaks against a fine-grid + bounded-refine maximum
-  of the exact solution (`reference.base_exact_peaks`): values to 3e-5 relative (the engine's
-  default tolerances give ~1e-5; the project's requirement is 1e-4), times to 1e-4 s.
+  of the exact solution (`reference.base_exact_peaks`): values to the project's requirement,
+  1e-4 relative (the engine's default tolerances give up to ~4e-5 for the occupant's
+  deceleration of a small batch), times to 1e-4 s.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import reference as R
 
 import jaxcrash as jc
-import reference as R
 
 SPEEDS_KMH = (20.0, 56.0, 100.0)
 STATE_TOL = 1e-6
 ACC_TOL = 1e-4
-PEAK_RTOL = 3e-5
+PEAK_RTOL = 1e-4
 TIME_TOL_S = 1e-4
 
 
