@@ -393,7 +393,8 @@ def run_in_chunks(
     Every array leaf of `lane_inputs` has the lane axis first; `shared` holds what all lanes
     share. The last ensemble is padded with copies of its last lane (a copy changes neither
     the step sizes nor the results), so every ensemble has the same shape and compiles once.
-    With several local devices, each device integrates one ensemble at a time.
+    With several local devices, each device integrates one ensemble at a time; a traced call
+    (inside `jax.jit`, `jax.grad`, ...) uses one device.
 
     With automatic ensembles (`settings.chunk_size` None) and more than one of them, the lanes
     are first sorted by `sort_keys` ((lanes,) arrays, the last one first): lanes of one
@@ -401,6 +402,11 @@ def run_in_chunks(
     (sorted by voltage, 20,000 random scenarios took 14 % fewer steps).
     """
     devices = tuple(jax.local_devices())
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((lane_inputs, shared))):
+        # Traced (under jit, grad, vmap): one device. The reverse-mode rule of diffrax's
+        # checkpointed loop fails inside `shard_map` (equinox compares the loop's example
+        # arguments with their sharding, which `shard_map` changes).
+        devices = devices[:1]
     size, n_used = chunk_layout(lanes, settings.chunk_size, len(devices))
     order = _similarity_order(sort_keys, lanes) if settings.chunk_size is None else None
     if order is not None and size < lanes:

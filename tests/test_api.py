@@ -161,6 +161,26 @@ def test_gradients_match_finite_differences():
                 metric, name, float(ad[i]), float(fd[i]))
 
 
+def test_gradient_of_a_batch_on_several_devices():
+    """A batch gradient where the forward pass alone would be split across the host devices
+    (the suite runs with one per core): equal to the mean of the single-lane gradients, since
+    one-lane ensembles make the lanes independent."""
+    speeds = jnp.array([35.0, 56.0, 85.0]) * KMH
+    settings = jc.SolverSettings(chunk_size=1)
+
+    def mean_peak(m, s):
+        return jnp.mean(jc.peaks(m, s, 2.5, settings=settings).deceleration_ms2[..., 3])
+
+    model = jc.ProposedModel()
+    batch = eqx.filter_grad(mean_peak)(model, speeds)
+    singles = [eqx.filter_grad(mean_peak)(model, s) for s in speeds]
+    for name in ("absorber.c3", "vehicle.M4", "mr.c1b"):
+        group, field = name.split(".")
+        got = getattr(getattr(batch, group), field)
+        want = np.mean([getattr(getattr(g, group), field) for g in singles])
+        np.testing.assert_allclose(got, want, rtol=1e-9, err_msg=name)
+
+
 def test_failing_lane_is_flagged_and_the_rest_survive():
     gain = jnp.array([1107.2, 1e200, 1107.2])  # lane 1's Bouc-Wen variable overflows
     model = jc.ProposedModel().with_params({"mr.A": gain})
