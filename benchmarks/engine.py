@@ -56,25 +56,36 @@ def worst_error(values, refs):
 # ---- methods ----------------------------------------------------------------------------------
 
 
-def engine_run(n: int, seed: int = 0, control_decelerations: bool = True):
-    """jaxcrash.peaks on n scenarios: (seconds, compile seconds, peak vectors, steps)."""
+def engine_run(n: int, seed: int = 0, settings: dict | None = None, warm: int | None = None):
+    """jaxcrash.peaks on n scenarios: (seconds, compile seconds, peak vectors of the first 200,
+    steps).
+
+    The first call compiles, on n scenarios or, with `warm`, on as few as give the same
+    ensemble shape (one ensemble per device: `warm` only says that a smaller batch will do)."""
     import jax
     import numpy as np
 
     import jaxcrash as jc
+    from jaxcrash._solve import chunk_layout
 
     speeds, volts = scenarios(n, seed)
     model = jc.ProposedModel()
-    settings = jc.SolverSettings(deceleration_tolerance=1.0 if control_decelerations else None)
+    solver_settings = jc.SolverSettings(**(settings or {}))
+    if warm is not None:
+        size, used = chunk_layout(n, solver_settings.chunk_size, jax.local_device_count())
+        warm = min(n, size * used)
+    else:
+        warm = n
     t0 = time.perf_counter()
-    p, stats = jc.peaks(model, speeds, volts, return_stats=True, settings=settings)
+    p = jc.peaks(model, speeds[:warm], volts[:warm], settings=solver_settings)
     jax.block_until_ready(p)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    p, stats = jc.peaks(model, speeds, volts, return_stats=True, settings=settings)
+    p, stats = jc.peaks(model, speeds, volts, return_stats=True, settings=solver_settings)
     jax.block_until_ready(p)
     seconds = time.perf_counter() - t0
-    d = p.to_dict()
+    k = min(n, 200)
+    d = jax.tree.map(lambda leaf: leaf[:k], p).to_dict()
     vectors = [
         peak_vector(
             {
@@ -82,17 +93,17 @@ def engine_run(n: int, seed: int = 0, control_decelerations: bool = True):
                 for k in ("displacement_m", "deceleration_ms2", "force_N")
             }
         )
-        for i in range(min(n, 200))
+        for i in range(k)
     ]
-    return seconds, first - seconds, np.asarray(vectors), float(np.mean(stats["num_steps"]))
+    compile_s = first - seconds * warm / n
+    return seconds, compile_s, np.asarray(vectors), float(np.mean(stats["num_steps"]))
 
 
 def scipy_run(method, speeds, volts, rtol=1e-6, atol=1e-8):
     """scipy solve_ivp one scenario at a time; peaks from the solver's own steps."""
     import numpy as np
-    from scipy.integrate import solve_ivp
-
     import reference as R
+    from scipy.integrate import solve_ivp
 
     veh, mr, ab = R.resolve_params(None)
     sols = []
@@ -169,30 +180,160 @@ def references(n_ref, seed=0):
     ]
 
 
-# ---- child process for the device counts -------------------------------------------------------
+# ---- child processes (the device count is fixed when JAX starts) ------------------------------
 
 
-def child(n: int, control: bool):
-    seconds, compile_s, vectors, steps = engine_run(n, control_decelerations=control)
+def child(spec: dict):
+    import resource
+
     import jax
 
-    json.dump(
-        {
-            "devices": jax.local_device_count(),
-            "seconds": seconds,
-            "compile_s": compile_s,
-            "steps": steps,
-            "vectors": vectors.tolist(),
-        },
-        sys.stdout,
+    kind = spec.get("kind", "engine")
+    if kind == "gradients":
+        out = gradient_costs(spec["n"])
+    else:
+        seconds, compile_s, vectors, steps = engine_run(
+            spec["n"], settings=spec.get("settings"), warm=spec.get("warm")
+        )
+        out = {"seconds": seconds, "compile_s": compile_s, "steps": steps}
+        out["vectors"] = vectors.tolist()
+    out["devices"] = jax.local_device_count()
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    json.dump(out, sys.stdout)
+
+
+def in_child(spec: dict, devices: int) -> dict:
+    env = dict(
+        os.environ,
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        JAXCRASH_HOST_DEVICES=str(devices),
     )
-
-
-def engine_in_child(n: int, devices: int, control: bool) -> dict:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-    cmd = [sys.executable, __file__, "--child", str(n)] + ([] if control else ["--fast"])
+    cmd = [sys.executable, __file__, "--child", json.dumps(spec)]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
+
+
+# ---- gradients ----------------------------------------------------------------------------------
+
+
+def gradient_costs(n: int) -> dict:
+    """Reverse-mode gradient of the batch mean of the occupant's peak deceleration with
+    respect to every model parameter, and the forward-mode Jacobian of all peaks with respect
+    to every parameter, each against the forward pass on the same n scenarios."""
+    import diffrax as dfx
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import jaxcrash as jc
+
+    speeds, volts = (jnp.asarray(a) for a in scenarios(n))
+    model = jc.ProposedModel()
+
+    def mean_peak(m):
+        return jnp.mean(jc.peaks(m, speeds, volts).deceleration_ms2[:, 3])
+
+    forward_settings = jc.SolverSettings(adjoint=dfx.ForwardMode())
+    # every differentiable parameter (the MR voltage range is a static setting)
+    names = [k for k, v in model.params().items() if eqx.is_array(v)]
+    values = jnp.asarray([float(model.params()[k]) for k in names])
+
+    def all_peaks(theta):
+        m = model.with_params(dict(zip(names, theta, strict=True)))
+        p = jc.peaks(m, speeds, volts, settings=forward_settings)
+        forces = jnp.stack([p.force_N[s] for s in STAGES], axis=-1)
+        return jnp.concatenate([p.displacement_m, p.deceleration_ms2, forces], axis=-1)
+
+    def timed(fn, *args):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        first = time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            best = min(best, time.perf_counter() - t0)
+        return best, first - best
+
+    fwd, fwd_c = timed(eqx.filter_jit(mean_peak), model)
+    rev, rev_c = timed(eqx.filter_jit(eqx.filter_grad(mean_peak)), model)
+    jac, jac_c = timed(jax.jit(jax.jacfwd(all_peaks)), values)
+    return {
+        "n": n,
+        "parameters": len(names),
+        "peaks": 12,
+        "forward_s": fwd,
+        "reverse_s": rev,
+        "jacfwd_s": jac,
+        "compile_s": {"forward": fwd_c, "reverse": rev_c, "jacfwd": jac_c},
+    }
+
+
+# ---- start-up of the command line ----------------------------------------------------------------
+
+
+def cli_startup() -> dict:
+    """Wall time of `jaxcrash simulate` in a new process: cold (empty compilation cache), with
+    the cache filled by that run, and with the cache turned off."""
+    import tempfile
+
+    exe = Path(sys.executable).with_name("jaxcrash")
+    cmd = [str(exe), "simulate", "--model", "proposed", "--speed-kmh", "35", "--voltage", "2.5"]
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        for label, value in (("cold", cache), ("cached", cache), ("cache off", "0")):
+            env = dict(os.environ, JAXCRASH_CACHE=value)
+            t0 = time.perf_counter()
+            subprocess.run(cmd, env=env, check=True, capture_output=True)
+            out[label] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import jaxcrash"], check=True)
+    out["import jaxcrash"] = time.perf_counter() - t0
+    return out
+
+
+# ---- FLOPs ----------------------------------------------------------------------------------------
+
+
+def flops_per_lane_step(lanes: int = 4096) -> float:
+    """XLA's count of the floating-point operations of one engine step (solver and peak
+    tracker) per lane, from the compiled step's cost analysis."""
+    import diffrax as dfx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxcrash as jc
+    from jaxcrash import _solve
+    from jaxcrash._tracking import PeakTracking
+
+    speeds, volts = (jnp.asarray(a) for a in scenarios(lanes))
+    model = jc.ProposedModel()
+    y0 = _solve.over_lanes(lambda m, s, v: m.initial_state(s, v))(model, speeds[None, :], volts)
+    y = y0 + 1e-3 * jnp.asarray(np.random.default_rng(0).normal(size=y0.shape))
+    term = dfx.ODETerm(_solve._vector_field)
+    solver = PeakTracking(
+        jc.SolverSettings().resolved_solver(model, lanes),
+        observe=_solve._observe,
+        invariant=_solve._energy,
+    )
+    args = (model, volts)
+    state = solver.init(term, 0.0, 0.3, y, args)
+    step = jax.jit(lambda y, st: solver.step(term, 0.0, 1e-4, y, args, st, False))
+    cost = step.lower(y, state).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost["flops"]) / lanes
+
+
+def cpu_mhz() -> float:
+    """The CPU clock [MHz] the kernel reports (first core), or 2,500 if unknown."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("cpu MHz"):
+                return float(line.split(":", 1)[1])
+    except (OSError, ValueError):
+        pass
+    return 2500.0
 
 
 def machine() -> str:
@@ -213,14 +354,62 @@ def machine() -> str:
     )
 
 
+def plot_work_precision(points: dict, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for label, series in points.items():
+        series = sorted(series)
+        ax.loglog(
+            [1e3 * t for t, _ in series], [e for _, e in series], "o-", label=label, markersize=4
+        )
+    ax.axhline(1e-4, color="grey", linestyle="--", linewidth=1)
+    ax.text(ax.get_xlim()[0], 1.15e-4, " 1e-4 accuracy bar", color="grey", fontsize=8)
+    ax.set_xlabel("wall time per simulation [ms] (lower is faster)")
+    ax.set_ylabel("worst relative peak error vs scipy Radau rtol 1e-11")
+    ax.set_title("Work-precision: proposed model, 20-100 km/h, 0-2.5 V")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_batch_sizes(sizes, rates, rss, lsoda_rate, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    ax.loglog(sizes, rates, "o-", label="jaxcrash.peaks (default settings, 2 devices)")
+    ax.axhline(lsoda_rate, color="C3", linestyle="--", label="scipy LSODA, one at a time")
+    ax.set_xlabel("scenarios in the batch")
+    ax.set_ylabel("simulations / s (compilation excluded)")
+    ax.grid(True, which="both", alpha=0.3)
+    right = ax.twinx()
+    right.semilogx(sizes, rss, "s:", color="C2", label="peak RSS [MB] (right axis)")
+    right.set_ylabel("peak resident memory of the process [MB]")
+    right.set_ylim(0, max(2048, 1.1 * max(rss)))
+    lines = ax.get_legend_handles_labels()
+    more = right.get_legend_handles_labels()
+    ax.legend(lines[0] + more[0], lines[1] + more[1], fontsize=8, loc="lower right")
+    ax.set_title("Throughput and memory against batch size")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--child", type=int)
-    parser.add_argument("--fast", action="store_true")
+    parser.add_argument("--child")
     args = parser.parse_args()
     if args.child:
-        child(args.child, not args.fast)
+        child(json.loads(args.child))
         return
     import numpy as np
 
@@ -228,62 +417,113 @@ def main():
     n_engine = 2_000 if quick else 20_000
     n_ref = 8 if quick else 40
     n_lsoda, n_radau, n_naive = (8, 4, 64) if quick else (200, 40, 500)
+    wp_lanes = 1_024 if quick else 8_192
+    wp_rtols = (1e-5, 1e-6) if quick else (1e-5, 4e-6, 2e-6, 1e-6, 3e-7, 1e-7)
+    batch_sizes = (1, 100, 2_000) if quick else (1, 10, 100, 1_000, 10_000, 100_000, 1_000_000)
+    grad_lanes = 8 if quick else 256
+    suffix = "-quick" if quick else ""
 
     refs = references(n_ref)
     speeds, volts = scenarios(max(n_ref, n_lsoda, n_radau, n_naive))
-    rows = []
+    rows, wp = [], {}
+
+    def add(name, rate, err, n):
+        rows.append((name, rate, err, n))
+
     lsoda_s, lsoda_v = scipy_run("LSODA", speeds[:n_lsoda], volts[:n_lsoda])
     lsoda_rate = n_lsoda / lsoda_s
-    rows.append(
-        (
-            "scipy LSODA rtol 1e-6, one at a time",
-            lsoda_rate,
-            worst_error(lsoda_v[:n_ref], refs),
-            n_lsoda,
-        )
+    add(
+        "scipy LSODA rtol 1e-6, one at a time",
+        lsoda_rate,
+        worst_error(lsoda_v[:n_ref], refs),
+        n_lsoda,
     )
+    wp["scipy LSODA (rtol 1e-4, 1e-6, 1e-8)"] = [(1 / lsoda_rate, rows[-1][2])]
     radau_s, radau_v = scipy_run("Radau", speeds[:n_radau], volts[:n_radau])
-    rows.append(
-        (
-            "scipy Radau rtol 1e-6, one at a time",
-            n_radau / radau_s,
-            worst_error(radau_v[: min(n_ref, n_radau)], refs[: min(n_ref, n_radau)]),
-            n_radau,
-        )
+    k = min(n_ref, n_radau)
+    add(
+        "scipy Radau rtol 1e-6, one at a time",
+        n_radau / radau_s,
+        worst_error(radau_v[:k], refs[:k]),
+        n_radau,
     )
-    for name, rtol in (("Kvaerno5", 1e-6), ("Tsit5", 1e-6)):
-        s, v = naive_run(name, speeds[:n_naive], volts[:n_naive], rtol, rtol * 1e-2)
-        rows.append(
-            (
-                f"naive jit(vmap(diffeqsolve)) {name} rtol {rtol:g}, SaveAt 301 ts",
-                n_naive / s,
-                worst_error(v[:n_ref], refs),
-                n_naive,
-            )
+    wp["scipy Radau (rtol 1e-4, 1e-6, 1e-8)"] = [(radau_s / n_radau, rows[-1][2])]
+    for rtol in (1e-4, 1e-8):
+        for method, n in (("LSODA", n_ref), ("Radau", min(n_ref, 20))):
+            sec, vec = scipy_run(method, speeds[:n], volts[:n], rtol=rtol, atol=rtol * 1e-2)
+            key = next(k for k in wp if k.startswith(f"scipy {method}"))
+            wp[key].append((sec / n, worst_error(vec, refs[:n])))
+    for name, rtol in (("Kvaerno5", 1e-6), ("Tsit5", 1e-6), ("Tsit5", 1e-8)):
+        if quick and rtol == 1e-8:
+            continue
+        sec, vec = naive_run(name, speeds[:n_naive], volts[:n_naive], rtol, rtol * 1e-2)
+        add(
+            f"naive jit(vmap(diffeqsolve)) {name} rtol {rtol:g}, SaveAt 301 ts",
+            n_naive / sec,
+            worst_error(vec[:n_ref], refs),
+            n_naive,
         )
+        wp.setdefault(f"naive jit(vmap) {name}, peaks from 301 points", []).append(
+            (sec / n_naive, rows[-1][2])
+        )
+
     engines = {}
-    for control, label in ((True, "default"), (False, "deceleration_tolerance=None")):
-        for d in (1, 2):
-            r = engines[(label, d)] = engine_in_child(n_engine, d, control)
-            rows.append(
-                (
-                    f"jaxcrash.peaks engine ({label}), {d} device{'s' if d > 1 else ''}",
-                    n_engine / r["seconds"],
-                    worst_error(np.asarray(r["vectors"])[:n_ref], refs),
-                    n_engine,
-                )
+    configs = (
+        ("default", {}, (1, 2)),
+        ("deceleration_tolerance=30", {"deceleration_tolerance": 30.0}, (2,)),
+        ("deceleration_tolerance=None", {"deceleration_tolerance": None}, (2,)),
+        ("deceleration_tolerance=1", {"deceleration_tolerance": 1.0}, (2,)),
+    )
+    for label, settings, device_counts in configs:
+        for d in device_counts:
+            r = engines[(label, d)] = in_child({"n": n_engine, "settings": settings}, d)
+            add(
+                f"jaxcrash.peaks engine ({label}), {d} device{'s' if d > 1 else ''}",
+                n_engine / r["seconds"],
+                worst_error(np.asarray(r["vectors"])[:n_ref], refs),
+                n_engine,
             )
 
+    engine_wp = wp.setdefault(f"jaxcrash engine, {wp_lanes:,} lanes, 2 devices (rtol sweep)", [])
+    for rtol in wp_rtols:
+        r = in_child({"n": wp_lanes, "settings": {"rtol": rtol, "atol": rtol * 1e-2}}, 2)
+        err = worst_error(np.asarray(r["vectors"])[:n_ref], refs)
+        engine_wp.append((r["seconds"] / wp_lanes, err))
+    plot_work_precision(wp, HERE / f"work-precision{suffix}.png")
+
+    batch = []
+    for n in batch_sizes:
+        r = in_child({"n": n, "warm": True}, 2)
+        batch.append((n, n / r["seconds"], r["peak_rss_mb"], r["seconds"]))
+    plot_batch_sizes(
+        [b[0] for b in batch],
+        [b[1] for b in batch],
+        [b[2] for b in batch],
+        lsoda_rate,
+        HERE / f"throughput-vs-batch{suffix}.png",
+    )
+    grads = in_child({"kind": "gradients", "n": grad_lanes}, 2)
+    startup = cli_startup()
+    flops = flops_per_lane_step()
+
+    import jaxcrash as jc
+
+    defaults = jc.SolverSettings()
     lines = [
         "# Batch engine benchmark" + (" (quick mode)" if quick else ""),
         "",
         f"Machine: {machine()}.",
         f"Command: `python benchmarks/engine.py{' --quick' if quick else ''}`.",
         "",
-        "Proposed model, 0.3 s crash, speeds uniform 20-100 km/h, voltages uniform 0-2.5 V. "
-        f"Worst peak error: relative, over displacements, decelerations and stage forces of the "
-        f"first {n_ref} scenarios, against scipy Radau at rtol 1e-11 (`tests/reference.py`). "
-        "Throughput excludes compilation.",
+        (
+            "Proposed model, 0.3 s crash, speeds uniform 20-100 km/h, voltages uniform 0-2.5 V. "
+            f"Worst peak error: relative, over displacements, decelerations and stage forces of the "
+            f"first {n_ref} scenarios, against scipy Radau at rtol 1e-11 (`tests/reference.py`). "
+            "Throughput excludes compilation. Default engine settings: "
+            f"rtol {defaults.rtol:g}, atol {defaults.atol:g}, decelerations held to "
+            f"{defaults.deceleration_tolerance:g}x the tolerances; the other rows change only "
+            "what they name."
+        ),
         "",
         "| method | scenarios | simulations / s | worst peak error | ratio to LSODA |",
         "|---|---:|---:|---:|---:|",
@@ -292,14 +532,93 @@ def main():
         lines.append(f"| {name} | {n:,} | {rate:,.0f} | {err:.1e} | {rate / lsoda_rate:.1f}x |")
     lines += [
         "",
-        "| engine | compile + first call overhead [s] | mean steps per ensemble |",
-        "|---|---:|---:|",
+        "| engine | compile + first call overhead [s] | mean steps per ensemble | peak RSS [MB] |",
+        "|---|---:|---:|---:|",
     ]
     for (label, d), r in engines.items():
-        lines.append(f"| {label}, {d} device(s) | {r['compile_s']:.1f} | {r['steps']:.0f} |")
+        lines.append(
+            f"| {label}, {d} device(s) | {r['compile_s']:.1f} | {r['steps']:.0f} "
+            f"| {r['peak_rss_mb']:.0f} |"
+        )
     speedup = engines[("default", 1)]["seconds"] / engines[("default", 2)]["seconds"]
     lines += ["", f"2-device speed-up (default settings): {speedup:.2f}x.", ""]
-    out = HERE / ("RESULTS-quick.md" if quick else "RESULTS.md")
+    lines += [
+        f"## Work-precision (`work-precision{suffix}.png`)",
+        "",
+        "| method | time per simulation [ms] | worst peak error |",
+        "|---|---:|---:|",
+    ]
+    for label, series in wp.items():
+        for t, e in sorted(series):
+            lines.append(f"| {label} | {1e3 * t:.3f} | {e:.1e} |")
+    lines += [
+        "",
+        f"## Throughput against batch size (`throughput-vs-batch{suffix}.png`)",
+        "",
+        (
+            "Default settings, 2 host devices, each size in a fresh process, compiled first on "
+            "one ensemble per device of the shape the batch uses (at most 4,096 lanes)."
+        ),
+        "",
+        "| scenarios | wall time [s] | simulations / s | ratio to LSODA | peak RSS [MB] |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for n, rate, rss, sec in batch:
+        lines.append(f"| {n:,} | {sec:.2f} | {rate:,.0f} | {rate / lsoda_rate:.1f}x | {rss:.0f} |")
+    g = grads
+    lines += [
+        "",
+        "## Gradients",
+        "",
+        (
+            f"{g['n']} scenarios, all {g['parameters']} model parameters; every call is traced "
+            "(`jax.jit`), so it runs on one device."
+        ),
+        "",
+        "| computation | wall time [s] | ratio to forward | compile [s] |",
+        "|---|---:|---:|---:|",
+        (
+            f"| forward: batch mean of the occupant's peak deceleration | {g['forward_s']:.3f} | 1.0x "
+            f"| {g['compile_s']['forward']:.1f} |"
+        ),
+        (
+            f"| reverse-mode gradient of it (recursive checkpointing) | {g['reverse_s']:.3f} "
+            f"| {g['reverse_s'] / g['forward_s']:.1f}x | {g['compile_s']['reverse']:.1f} |"
+        ),
+        (
+            f"| forward-mode Jacobian: {g['peaks']} peaks x {g['parameters']} parameters per scenario "
+            f"(`jax.jacfwd`, `diffrax.ForwardMode`) | {g['jacfwd_s']:.3f} "
+            f"| {g['jacfwd_s'] / g['forward_s']:.1f}x | {g['compile_s']['jacfwd']:.1f} |"
+        ),
+        "",
+        "## Start-up of `jaxcrash simulate` (new process, wall time)",
+        "",
+        "| case | seconds |",
+        "|---|---:|",
+    ]
+    lines += [f"| {k} | {v:.2f} |" for k, v in startup.items()]
+    mhz = cpu_mhz()
+    peak_gflops = 32 * mhz / 1e3
+    per_step_ns = (
+        1e9 / (n_engine / engines[("default", 1)]["seconds"]) / engines[("default", 1)]["steps"]
+    )
+    lines += [
+        "",
+        "## Arithmetic intensity",
+        "",
+        (
+            f"XLA counts {flops:,.0f} floating-point operations per lane per step (solver and peak "
+            f"tracker, from the compiled step's cost analysis). At the measured "
+            f"{per_step_ns:,.0f} ns per lane-step on one device that is "
+            f"{flops / per_step_ns:.2f} GFLOP/s; the float64 limit of one core is "
+            f"{peak_gflops:.0f} GFLOP/s (32 FLOP per cycle with two AVX-512 FMA units at "
+            f"{mhz:,.0f} MHz), so the engine reaches {100 * flops / per_step_ns / peak_gflops:.1f} % "
+            "of it. It is bound by memory traffic between XLA's CPU kernels and their overhead, "
+            "not by arithmetic (`README.md`)."
+        ),
+        "",
+    ]
+    out = HERE / f"RESULTS{suffix}.md"
     out.write_text("\n".join(lines))
     print("\n".join(lines))
 
