@@ -17,8 +17,10 @@ _runtime.configure_precision(_jax)
 _runtime.configure_compilation_cache(_jax)
 
 from ._api import SimulationError as SimulationError
+from ._api import crash_metrics as crash_metrics
 from ._api import peaks as peaks
 from ._api import simulate as simulate
+from ._crash_metrics import CrashMetrics as CrashMetrics
 from ._metrics import STATUS_MESSAGES as STATUS_MESSAGES
 from ._metrics import Peaks as Peaks
 from ._models import AbstractCrashModel as AbstractCrashModel

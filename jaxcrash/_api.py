@@ -8,6 +8,7 @@ Speeds are in m/s, voltages in V, times in s.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import equinox as eqx
@@ -15,6 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._crash_metrics import (
+    ASI_WINDOW_S,
+    CLIP_WINDOW_S,
+    CrashMetrics,
+    crash_metrics_from_histories,
+    window_samples,
+)
 from ._inputs import prepare
 from ._metrics import (
     STATUS_MESSAGES,
@@ -64,6 +72,23 @@ def _trajectory_chunk(lane_inputs, shared):
     def lane(model, states, voltage, status):
         traj = trajectory_from_states(model, ts, states, voltage, status)
         return mask_failed(traj, status)
+
+    assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
+    return assemble(model, states, voltage, status), stats
+
+
+def _crash_chunk(lane_inputs, shared):
+    (lane_model, speed, voltage), (shared_model, (ts, windows), settings, preenergised) = (
+        lane_inputs,
+        shared,
+    )
+    model = eqx.combine(lane_model, shared_model)
+    states, status, stats = chunk_trajectory(model, speed, voltage, ts, settings, preenergised)
+
+    def lane(model, states, voltage, status):
+        a = jax.vmap(lambda y: model.accelerations(y, voltage))(states)
+        metrics = crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
+        return mask_failed(metrics, status), status
 
     assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
     return assemble(model, states, voltage, status), stats
@@ -170,3 +195,47 @@ def simulate(
     )
     _report_failures(result.status, raise_on_failure)
     return (result, stats) if return_stats else result
+
+
+CRASH_METRICS_POINTS = 3001  # 0.1 ms over the default 0.3 s
+CRASH_METRICS_CHUNK = 512  # lanes per ensemble: each holds its whole history in memory
+
+
+def crash_metrics(
+    model: AbstractCrashModel,
+    speed,
+    voltage=0.0,
+    *,
+    t_end=0.3,
+    n_points: int = CRASH_METRICS_POINTS,
+    preenergised: bool = False,
+    settings: SolverSettings = DEFAULT_SETTINGS,
+    raise_on_failure: bool | None = None,
+) -> CrashMetrics:
+    """Crash-engineering metrics: maximum dynamic crush, time to stop and rebound velocity of
+    the vehicle body (M3), the occupant's (M4) 3 ms clip deceleration, and the Occupant Load
+    Criterion and Acceleration Severity Index of the body pulse (definitions and sources in
+    `docs/model.md`).
+
+    Arguments as for `peaks`; the metrics come from the solution on `n_points` equally spaced
+    times over [0, t_end] (default 0.1 ms apart: the 3 ms and 50 ms windows are resolved to
+    1/30 and 1/500 of their length). Batches run in ensembles of at most 512 lanes unless
+    `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
+    Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
+    """
+    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 2:
+        raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
+    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
+    if settings.chunk_size is None:
+        lanes = shape[0] if shape else 1
+        if lanes > CRASH_METRICS_CHUNK:
+            settings = dataclasses.replace(settings, chunk_size=CRASH_METRICS_CHUNK)
+    ts = jnp.linspace(0.0, t_end, int(n_points))
+    windows = tuple(
+        window_samples(float(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
+    )
+    (metrics, status), _ = _run(
+        _crash_chunk, model, speed, voltage, (ts, windows), settings, preenergised, shape
+    )
+    _report_failures(status, raise_on_failure)
+    return metrics

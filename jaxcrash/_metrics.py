@@ -54,6 +54,7 @@ class Peaks(eqx.Module):
       when (M1's is at t = 0).
     - `force_N`: `{stage: (...)}` [N], peak |F| of each stage of ONE absorber system: `bumper`
       (both models), `mr`, `spring`, `piston` (proposed model).
+    - `force_time_s`: `{stage: (...)}` [s], when each of those peaks occurs.
     - `mr_energy_paper_J` (...) [J]: max over t of the integral of F_MR dx2 (the paper's
       Table 8 quantity); None for the base model.
     - `mr_work_J` (...) [J]: net work done on one MR absorber over [0, t_end]; None for the base.
@@ -67,6 +68,7 @@ class Peaks(eqx.Module):
     deceleration_ms2: jax.Array
     deceleration_time_s: jax.Array
     force_N: dict[str, jax.Array]
+    force_time_s: dict[str, jax.Array]
     mr_energy_paper_J: jax.Array | None
     mr_work_J: jax.Array | None
     energy_balance_residual: jax.Array
@@ -88,6 +90,9 @@ class Peaks(eqx.Module):
             "deceleration_ms2": plain(self.deceleration_ms2),
             "deceleration_time_s": plain(self.deceleration_time_s),
             "force_N": {k: plain(self.force_N[k]) for k in STAGE_ORDER if k in self.force_N},
+            "force_time_s": {
+                k: plain(self.force_time_s[k]) for k in STAGE_ORDER if k in self.force_time_s
+            },
         }
         if self.mr_energy_paper_J is not None:
             out["mr_energy_paper_J"] = plain(self.mr_energy_paper_J)
@@ -102,7 +107,12 @@ def peaks_from_tracking(model, tracked, y_end, status) -> Peaks:
     value, time = tracked.value, tracked.time
     n_stages = len(model.stage_names)
     force_values = value[8 : 8 + 2 * n_stages].reshape(n_stages, 2)
+    force_times = time[8 : 8 + 2 * n_stages].reshape(n_stages, 2)
     force = {name: jnp.max(force_values[i]) for i, name in enumerate(model.stage_names)}
+    force_time = {  # the time of the larger of the peaks of +F and -F
+        name: jnp.where(force_values[i, 0] >= force_values[i, 1], *force_times[i])
+        for i, name in enumerate(model.stage_names)
+    }
     if isinstance(model, ProposedModel):
         mr_energy_paper = value[8 + 2 * n_stages]
         mr_work = model.mr_work(y_end)
@@ -115,6 +125,7 @@ def peaks_from_tracking(model, tracked, y_end, status) -> Peaks:
         deceleration_ms2=value[4:8],
         deceleration_time_s=time[4:8],
         force_N=force,
+        force_time_s=force_time,
         mr_energy_paper_J=mr_energy_paper,
         mr_work_J=mr_work,
         energy_balance_residual=tracked.invariant_drift / ke0,

@@ -96,7 +96,8 @@ def test_peak_fields_and_to_dict_keys():
     d = jc.peaks(jc.ProposedModel(), 35 * KMH, 2.5).to_dict()
     assert list(d) == [
         "displacement_m", "displacement_time_s", "deceleration_ms2", "deceleration_time_s",
-        "force_N", "mr_energy_paper_J", "mr_work_J", "energy_balance_residual", "status",
+        "force_N", "force_time_s", "mr_energy_paper_J", "mr_work_J", "energy_balance_residual",
+        "status",
     ]
     assert list(d["force_N"]) == ["bumper", "mr", "spring", "piston"]
     assert all(isinstance(x, float) for x in d["displacement_m"]) and len(d["displacement_m"]) == 4

@@ -157,6 +157,8 @@ def compare_peaks(got, ref, case, model_name):
     assert set(got["force_N"]) == set(ref["force_N"]), (got["force_N"].keys(), ref["force_N"])
     for name in ref["force_N"]:
         value("force_N", f"force {name}", got["force_N"][name], ref["force_N"][name])
+        time(f"force time {name}", got["force_time_s"][name], ref["force_time_s"][name],
+             ref["sharpness"]["force"][name])
     if model_name == "proposed":
         value("mr_energy_paper_J", "mr_energy_paper_J", got["mr_energy_paper_J"],
               ref["mr_energy_paper_J"])

@@ -1,0 +1,191 @@
+"""Crash-engineering metrics from time histories on a uniform grid.
+
+The paper reports peaks only; crash engineers judge a pulse by these (definitions below, with
+their sources). All functions take arrays with the time axis last and any leading batch axes,
+and are pure `jax.numpy` (differentiable almost everywhere, no Python loops over lanes).
+
+Which mass is which: in the 4-DOF Dodge Neon model (Marzbanrad and Pahlavani 2011, the paper's
+base model) M1 is the bumper and front structure, M2 the engine and engine room, M3 the body of
+the vehicle (700 kg, the largest mass, where the passenger compartment and the sill/B-pillar
+accelerometers of a crash test sit) and M4 the occupant. The **vehicle body is M3**: its
+displacement is the crush of the front structure against the rigid barrier, its velocity and
+acceleration are the vehicle pulse that OLC and ASI are defined on. The **occupant is M4**.
+
+- `max_crush_m`: maximum dynamic crush, the largest displacement of the body toward the barrier
+  (the barrier is rigid and every mass starts at 0, so this is the front-end deformation).
+- `time_to_stop_s`: first time the body's velocity reaches zero (NaN if it does not stop before
+  t_end).
+- `rebound_velocity_ms`: largest speed of the body away from the barrier after the stop
+  (>= 0 m/s; 0 if it does not rebound).
+- `occupant_clip3ms_ms2`: 3 ms clip of the occupant's deceleration (FMVSS 208 / ECE R94
+  practice): the highest level the deceleration stays at or above continuously for 3 ms,
+  max over t of min over [t, t + 3 ms].
+- `olc_ms2`: Occupant Load Criterion (Kuebler et al. 2009; Euro NCAP, Full Width and MPDB
+  protocols) from the body pulse: a virtual occupant flies freely for 65 mm relative to the
+  vehicle, then decelerates at a constant rate so that it comes to the vehicle's velocity
+  after a further 235 mm; that constant deceleration is the OLC [m/s^2] (NaN if the 300 mm
+  are not reached before t_end). For a constant deceleration pulse a it is a * 300 / 235.
+- `asi`: Acceleration Severity Index (EN 1317-1), longitudinal component only: the largest
+  50 ms moving average of the body's acceleration divided by 12 g (the lateral and vertical
+  terms are zero in a 1-D model).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+G = 9.80665  # standard gravity [m/s^2]
+BODY, OCCUPANT = 2, 3  # indices of M3 and M4
+OLC_FREE_FLIGHT_M = 0.065
+OLC_RESTRAINT_M = 0.235
+ASI_WINDOW_S = 0.050
+ASI_LIMIT_X = 12.0 * G
+CLIP_WINDOW_S = 0.003
+
+
+def _spacing(t: jax.Array) -> jax.Array:
+    return t[..., 1] - t[..., 0]
+
+
+def window_samples(t_end: float, n_points: int, window: float) -> int:
+    """Grid intervals spanned by `window` seconds on `n_points` equally spaced times over
+    [0, t_end]; ValueError where the grid cannot resolve it."""
+    dt = float(t_end) / (n_points - 1)
+    k = round(window / dt)
+    if k < 1 or k >= n_points:
+        raise ValueError(
+            f"the time grid (spacing {dt:g} s over {n_points} points) cannot resolve a "
+            f"{window:g} s window: use more points"
+        )
+    return k
+
+
+def _concrete_window(t, window: float) -> int:
+    flat = t.reshape(-1, t.shape[-1])[0]
+    return window_samples(float(flat[-1] - flat[0]), t.shape[-1], window)
+
+
+def clip_deceleration(t, deceleration, window: float = CLIP_WINDOW_S, k=None) -> jax.Array:
+    """Highest level the deceleration stays at or above for `window` seconds [m/s^2]:
+    max over t of min of `deceleration` over [t, t + window] (samples on a uniform grid;
+    `k`, the window in grid intervals, where t is traced)."""
+    k = _concrete_window(t, window) if k is None else k
+    n = deceleration.shape[-1] - k
+    lowest = deceleration[..., :n]
+    for i in range(1, k + 1):  # k is a few tens; each slice is a whole-batch operation
+        lowest = jnp.minimum(lowest, deceleration[..., i : i + n])
+    return jnp.max(lowest, axis=-1)
+
+
+def _cumulative_trapezoid(t, f):
+    dt = _spacing(t)[..., None]
+    steps = 0.5 * (f[..., 1:] + f[..., :-1]) * dt
+    return jnp.concatenate([jnp.zeros_like(f[..., :1]), jnp.cumsum(steps, axis=-1)], axis=-1)
+
+
+def asi_longitudinal(t, acceleration, window: float = ASI_WINDOW_S, k=None) -> jax.Array:
+    """EN 1317 Acceleration Severity Index from the longitudinal acceleration only:
+    max over t of |mean of a over [t, t + window]| / 12 g (dimensionless; `k` as for
+    `clip_deceleration`)."""
+    k = _concrete_window(t, window) if k is None else k
+    integral = _cumulative_trapezoid(t, acceleration)
+    mean = (integral[..., k:] - integral[..., :-k]) / (k * _spacing(t)[..., None])
+    return jnp.max(jnp.abs(mean), axis=-1) / ASI_LIMIT_X
+
+
+def _first_crossing(t, f):
+    """First time where f (increasing through 0) changes sign from < 0 to >= 0, by linear
+    interpolation between samples; NaN where it never does. Also returns the index after it."""
+    above = f >= 0
+    index = jnp.argmax(above, axis=-1)
+    found = jnp.any(above, axis=-1)
+    before = jnp.maximum(index - 1, 0)
+    f0 = jnp.take_along_axis(f, before[..., None], -1)[..., 0]
+    f1 = jnp.take_along_axis(f, index[..., None], -1)[..., 0]
+    t0 = jnp.take_along_axis(t, before[..., None], -1)[..., 0]
+    t1 = jnp.take_along_axis(t, index[..., None], -1)[..., 0]
+    weight = jnp.where(f1 > f0, -f0 / jnp.where(f1 > f0, f1 - f0, 1.0), 0.0)
+    crossing = jnp.where(index == 0, t1, t0 + weight * (t1 - t0))
+    return jnp.where(found, crossing, jnp.nan)
+
+
+def time_to_stop(t, velocity) -> jax.Array:
+    """First time [s] the velocity (time axis last) reaches zero; NaN if it does not."""
+    return _first_crossing(jnp.broadcast_to(t, velocity.shape), -velocity)
+
+
+def occupant_load_criterion(t, velocity, displacement) -> jax.Array:
+    """OLC [m/s^2] of a vehicle pulse given the vehicle's velocity [m/s] and displacement [m]
+    on a uniform grid starting at impact (definition in the module doc)."""
+    t = jnp.broadcast_to(t, velocity.shape)
+    v0 = velocity[..., :1]
+    free_gap = v0 * t - displacement  # occupant flying freely, relative to the vehicle
+    t1 = _first_crossing(t, free_gap - OLC_FREE_FLIGHT_M)[..., None]
+    # Restrained phase from t1: constant deceleration that brings the occupant to the vehicle's
+    # velocity at t2; its relative displacement at t2 is then
+    #   v0 t2 - (v0 - v(t2)) (t2 - t1) / 2 - x(t2), to reach 65 + 235 mm.
+    after = t > t1
+    gap = v0 * t - 0.5 * (v0 - velocity) * (t - t1) - displacement
+    total = OLC_FREE_FLIGHT_M + OLC_RESTRAINT_M
+    t2 = _first_crossing(t, jnp.where(after, gap - total, -1.0))
+    v2 = _interpolate(t, velocity, t2)
+    return (v0[..., 0] - v2) / (t2 - t1[..., 0])
+
+
+def _interpolate(t, f, at):
+    """f at times `at` (one per lane) by linear interpolation on each lane's grid."""
+    index = jnp.clip(jnp.sum(t <= at[..., None], axis=-1), 1, t.shape[-1] - 1)
+    t0 = jnp.take_along_axis(t, (index - 1)[..., None], -1)[..., 0]
+    t1 = jnp.take_along_axis(t, index[..., None], -1)[..., 0]
+    f0 = jnp.take_along_axis(f, (index - 1)[..., None], -1)[..., 0]
+    f1 = jnp.take_along_axis(f, index[..., None], -1)[..., 0]
+    return f0 + (at - t0) / (t1 - t0) * (f1 - f0)
+
+
+class CrashMetrics(eqx.Module):
+    """Crash-engineering metrics of one crash, or of a batch (leading batch axis on every
+    field). Definitions, sources and the choice of M3 as the vehicle body: module
+    `jaxcrash._crash_metrics`.
+
+    - `max_crush_m` [m], `time_to_stop_s` [s], `rebound_velocity_ms` [m/s] of the body (M3);
+    - `occupant_clip3ms_ms2` [m/s^2]: 3 ms clip of the occupant's (M4) deceleration;
+    - `olc_ms2` [m/s^2]: Occupant Load Criterion of the body pulse;
+    - `asi` [-]: Acceleration Severity Index (longitudinal) of the body pulse.
+    """
+
+    max_crush_m: jax.Array
+    time_to_stop_s: jax.Array
+    rebound_velocity_ms: jax.Array
+    occupant_clip3ms_ms2: jax.Array
+    olc_ms2: jax.Array
+    asi: jax.Array
+
+    def to_dict(self) -> dict[str, float]:
+        """One scenario's metrics as plain floats (SI units; the names are the JSON keys)."""
+        if jnp.ndim(self.asi):
+            raise ValueError("to_dict() needs a single scenario; index the batch first")
+        return {name: float(getattr(self, name)) for name in CRASH_METRIC_NAMES}
+
+
+CRASH_METRIC_NAMES = tuple(CrashMetrics.__dataclass_fields__)
+
+
+def crash_metrics_from_histories(t, x, v, a, windows=None) -> CrashMetrics:
+    """Metrics from time histories on a uniform grid starting at impact: `t` (..., T) [s];
+    `x`, `v`, `a` (..., T, 4): displacement [m], velocity [m/s] and acceleration [m/s^2] of
+    M1..M4 (a `Trajectory`'s fields). `windows`: the 3 ms and 50 ms windows in grid intervals
+    (`window_samples`), needed where t is traced."""
+    k_clip, k_asi = (None, None) if windows is None else windows
+    t = jnp.broadcast_to(t, x.shape[:-1])
+    x_body, v_body, a_body = x[..., BODY], v[..., BODY], a[..., BODY]
+    rebound = jnp.maximum(-jnp.min(v_body, axis=-1), 0.0)
+    return CrashMetrics(
+        max_crush_m=jnp.max(x_body, axis=-1),
+        time_to_stop_s=time_to_stop(t, v_body),
+        rebound_velocity_ms=rebound,
+        occupant_clip3ms_ms2=clip_deceleration(t, -a[..., OCCUPANT], k=k_clip),
+        olc_ms2=occupant_load_criterion(t, v_body, x_body),
+        asi=asi_longitudinal(t, a_body, k=k_asi),
+    )

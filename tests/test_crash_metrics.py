@@ -1,0 +1,115 @@
+"""Crash-engineering metrics against hand-computed pulses, and against the peak metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jaxcrash as jc
+from jaxcrash._crash_metrics import (
+    G,
+    asi_longitudinal,
+    clip_deceleration,
+    crash_metrics_from_histories,
+    occupant_load_criterion,
+    window_samples,
+)
+
+KMH = 1.0 / 3.6
+T = np.linspace(0.0, 0.3, 3001)  # 0.1 ms
+
+
+def constant_pulse(a0=200.0, v0=30.0):
+    """Vehicle braked at a constant a0 [m/s^2] from v0 [m/s] until it stops, then at rest."""
+    moving = T < v0 / a0
+    v = np.where(moving, v0 - a0 * T, 0.0)
+    x = np.where(moving, v0 * T - 0.5 * a0 * T**2, v0**2 / (2 * a0))
+    a = np.where(moving, -a0, 0.0)
+    return x, v, a
+
+
+def as_masses(*series):
+    return [np.stack([s] * 4, axis=-1) for s in series]
+
+
+def test_constant_deceleration_pulse_has_known_metrics():
+    a0, v0 = 200.0, 30.0
+    x, v, a = constant_pulse(a0, v0)
+    m = crash_metrics_from_histories(T, *as_masses(x, v, a))
+    # free flight 65 mm, then 235 mm at the OLC: for a constant pulse OLC = a0 * 300 / 235
+    # (the occupant is restrained before the vehicle stops: t2 = 0.6 / sqrt(0.13 a0) < v0 / a0)
+    assert 0.6 / np.sqrt(0.13 * a0) < v0 / a0
+    assert float(m.olc_ms2) == pytest.approx(a0 * 0.300 / 0.235, rel=1e-5)
+    assert float(m.asi) == pytest.approx(a0 / (12 * G), rel=1e-9)  # pulse longer than 50 ms
+    assert float(m.occupant_clip3ms_ms2) == pytest.approx(a0, rel=1e-12)
+    assert float(m.time_to_stop_s) == pytest.approx(v0 / a0, abs=1e-9)
+    assert float(m.max_crush_m) == pytest.approx(v0**2 / (2 * a0), rel=1e-12)
+    assert float(m.rebound_velocity_ms) == 0.0
+
+
+def test_triangular_pulse_clip_and_short_pulse_asi():
+    peak, width = 400.0, 0.020  # symmetric triangle: 0 -> 400 m/s^2 -> 0 over 20 ms
+    tri = np.clip(peak * (1 - np.abs(T - 0.05) / (width / 2)), 0.0, None)
+    # the level held continuously for 3 ms is where the triangle is 3 ms wide
+    assert float(clip_deceleration(T, tri)) == pytest.approx(peak * (1 - 0.003 / width), rel=1e-9)
+    box = np.where((T >= 0.05) & (T < 0.07), -150.0, 0.0)  # 20 ms of 150 m/s^2
+    # the best 50 ms window holds all of it: mean 150 * 20 / 50 (trapezoid edges: 1e-3)
+    assert float(asi_longitudinal(T, box)) == pytest.approx(150.0 * 0.4 / (12 * G), rel=1e-2)
+
+
+def test_rebound_and_time_to_stop_of_an_oscillation():
+    w, v0 = 2 * np.pi / 0.2, 10.0  # undamped: v = v0 cos(w t), stops at a quarter period
+    v = v0 * np.cos(w * T)
+    x, a = v0 / w * np.sin(w * T), -v0 * w * np.sin(w * T)
+    m = crash_metrics_from_histories(T, *as_masses(x, v, a))
+    assert float(m.time_to_stop_s) == pytest.approx(0.05, abs=1e-8)
+    assert float(m.rebound_velocity_ms) == pytest.approx(v0, rel=1e-9)
+    assert float(m.max_crush_m) == pytest.approx(v0 / w, rel=1e-6)
+
+
+def test_olc_is_nan_when_300_mm_are_not_reached():
+    x, v, _ = constant_pulse(a0=2000.0, v0=5.0)  # stops after 6 mm of crush
+    short = T <= 0.04
+    olc = occupant_load_criterion(T[short], v[short], x[short])
+    assert np.isnan(float(olc))
+
+
+def test_metrics_are_batched():
+    pulses = [constant_pulse(a0, 30.0) for a0 in (150.0, 200.0, 250.0)]
+    stacked = [np.stack(arrays) for arrays in zip(*[as_masses(*p) for p in pulses])]
+    batch = crash_metrics_from_histories(T, *stacked)
+    for k, p in enumerate(pulses):
+        one = crash_metrics_from_histories(T, *as_masses(*p))
+        for name in jc._crash_metrics.CRASH_METRIC_NAMES:
+            assert float(getattr(batch, name)[k]) == pytest.approx(
+                float(getattr(one, name)), rel=1e-12
+            )
+
+
+def test_coarse_grid_is_rejected():
+    with pytest.raises(ValueError, match="cannot resolve a 0.003 s window"):
+        window_samples(0.3, 11, 0.003)
+    with pytest.raises(ValueError, match="n_points"):
+        jc.crash_metrics(jc.BaseModel(), 10.0, n_points=1)
+
+
+def test_simulated_metrics_agree_with_the_peaks():
+    """jc.crash_metrics on real crashes: the crush is M3's peak displacement, the occupant's
+    3 ms clip lies below its peak deceleration, and a batch equals its lanes."""
+    speeds = np.array([35.0, 65.0]) * KMH
+    model = jc.ProposedModel()
+    metrics = jc.crash_metrics(model, speeds, 2.5)
+    p = jc.peaks(model, speeds, 2.5)
+    np.testing.assert_allclose(metrics.max_crush_m, p.displacement_m[:, 2], rtol=1e-5)
+    assert np.all(np.asarray(metrics.occupant_clip3ms_ms2) < np.asarray(p.deceleration_ms2[:, 3]))
+    assert np.all(
+        np.asarray(metrics.occupant_clip3ms_ms2) > 0.9 * np.asarray(p.deceleration_ms2[:, 3])
+    )
+    assert np.all(
+        np.asarray(metrics.time_to_stop_s) <= np.asarray(p.displacement_time_s[:, 2]) + 1e-4
+    )
+    one = jc.crash_metrics(model, speeds[1], 2.5)
+    d = one.to_dict()
+    assert list(d) == list(jc._crash_metrics.CRASH_METRIC_NAMES)
+    for name, value in d.items():
+        assert value == pytest.approx(float(getattr(metrics, name)[1]), rel=1e-4, abs=1e-9)
