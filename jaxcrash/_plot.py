@@ -1,4 +1,4 @@
-"""Plots of crash time histories (matplotlib, imported only by the CLI and by studies)."""
+"""Plots of crash time histories (matplotlib, imported only where a plot is drawn)."""
 
 from __future__ import annotations
 

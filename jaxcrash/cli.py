@@ -1,4 +1,4 @@
-"""Command line interface: `jaxcrash simulate ...`.
+"""Command line interface: `jaxcrash simulate | report | reproduce ...`.
 
 Bad input (a non-numeric or non-physical value, an unknown model or parameter) prints one line
 to stderr naming the value and what is allowed, and exits with code 2; a failed solve prints one
@@ -31,11 +31,15 @@ class _Parser(argparse.ArgumentParser):
 def _parse_param(text: str) -> tuple[str, float]:
     name, sep, value = text.partition("=")
     if not sep or "." not in name:
-        raise UsageError(f"--param {text!r} is invalid: expected group.name=value, e.g. absorber.c3=30000")
+        raise UsageError(
+            f"--param {text!r} is invalid: expected group.name=value, e.g. absorber.c3=30000"
+        )
     try:
         number = float(value)
     except ValueError:
-        raise UsageError(f"--param {name}={value!r} is invalid: the value must be a number") from None
+        raise UsageError(
+            f"--param {name}={value!r} is invalid: the value must be a number"
+        ) from None
     return name.strip(), number
 
 
@@ -43,7 +47,9 @@ def _parse_speed_kmh(text: str) -> float:
     try:
         speed = float(text)
     except ValueError:
-        raise UsageError(f"--speed-kmh {text!r} is not a number: give the impact speed in km/h") from None
+        raise UsageError(
+            f"--speed-kmh {text!r} is not a number: give the impact speed in km/h"
+        ) from None
     if not (math.isfinite(speed) and speed > 0):
         raise UsageError(f"--speed-kmh {text} is invalid: must be a finite number > 0 (km/h)")
     return speed
@@ -78,28 +84,88 @@ def build_parser() -> argparse.ArgumentParser:
             "energies [J] and the energy-balance residual."
         ),
     )
-    sim.add_argument("--model", default="proposed", choices=_MODELS,
-                     help="base: the car alone; proposed: with the four-stage MR system (default)")
-    sim.add_argument("--speed-kmh", required=True, metavar="S",
-                     help="impact speed into the rigid barrier [km/h], > 0")
-    sim.add_argument("--voltage", default="0", metavar="V",
-                     help="applied MR voltage [V], within 0-2.5 V (ignored by the base model; default 0)")
-    sim.add_argument("--param", action="append", default=[], metavar="group.name=value",
-                     help="override a parameter in SI units, e.g. absorber.c3=30000 or "
-                          "vehicle.M4=95 (repeatable; groups: vehicle, mr, absorber)")
-    sim.add_argument("--t-end", default="0.3", metavar="T",
-                     help="simulated duration [s], > 0 (default 0.3)")
-    sim.add_argument("--preenergised", action="store_true",
-                     help="start the MR coil at the applied voltage (u(0) = V) instead of u(0) = 0")
-    sim.add_argument("--json", action="store_true",
-                     help="print the peak metrics as JSON (SI units, keys as in the model docs)")
-    sim.add_argument("--csv", metavar="FILE",
-                     help="write the time histories (SI units in the column names) to FILE")
-    sim.add_argument("--plot", metavar="FILE.png",
-                     help="draw displacement, velocity and deceleration of the four masses to FILE.png")
-    sim.add_argument("--n-points", default="601", metavar="N",
-                     help="number of equally spaced output times for --csv/--plot (default 601)")
+    _scenario_arguments(sim)
+    sim.add_argument(
+        "--json",
+        action="store_true",
+        help="print the peak and crash-engineering metrics as JSON (SI units, keys "
+        "as in the model docs)",
+    )
+    sim.add_argument(
+        "--csv",
+        metavar="FILE",
+        help="write the time histories (SI units in the column names) to FILE",
+    )
+    sim.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="draw displacement, velocity and deceleration of the four masses to FILE.png",
+    )
+    sim.add_argument(
+        "--n-points",
+        default="601",
+        metavar="N",
+        help="number of equally spaced output times for --csv/--plot (default 601)",
+    )
+    rep = sub.add_parser(
+        "reproduce",
+        help="regenerate the paper's Tables 4-8 and Figs. 11-19 with a deviation report",
+        description=(
+            "Regenerate the paper's Tables 4-8 (tidy CSV and Markdown, beside the published "
+            "values), Figs. 11-19 (PNG) and report.md (every number the paper states next to "
+            "ours, deviations and their causes, energy breakdown, crash metrics) under DIR."
+        ),
+    )
+    rep.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    one = sub.add_parser(
+        "report",
+        help="write one crash's report (Markdown, JSON, PNG plots)",
+        description=(
+            "Write one crash's report into DIR: report.md and report.json (peaks, "
+            "crash-engineering metrics, energy per element) and PNG plots of the kinematics, "
+            "the stage forces and the energy breakdown over time."
+        ),
+    )
+    _scenario_arguments(one)
+    one.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
     return parser
+
+
+def _scenario_arguments(parser) -> None:
+    parser.add_argument(
+        "--model",
+        default="proposed",
+        choices=_MODELS,
+        help="base: the car alone; proposed: with the four-stage MR system (default)",
+    )
+    parser.add_argument(
+        "--speed-kmh",
+        required=True,
+        metavar="S",
+        help="impact speed into the rigid barrier [km/h], > 0",
+    )
+    parser.add_argument(
+        "--voltage",
+        default="0",
+        metavar="V",
+        help="applied MR voltage [V], within 0-2.5 V (ignored by the base model; default 0)",
+    )
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="group.name=value",
+        help="override a parameter in SI units, e.g. absorber.c3=30000 or "
+        "vehicle.M4=95 (repeatable; groups: vehicle, mr, absorber)",
+    )
+    parser.add_argument(
+        "--t-end", default="0.3", metavar="T", help="simulated duration [s], > 0 (default 0.3)"
+    )
+    parser.add_argument(
+        "--preenergised",
+        action="store_true",
+        help="start the MR coil at the applied voltage (u(0) = V) instead of u(0) = 0",
+    )
 
 
 def _build_model(name: str, params: list[str]):
@@ -110,7 +176,7 @@ def _build_model(name: str, params: list[str]):
     return model.with_params(changes) if changes else model
 
 
-def _format_table(model, speed_kmh, voltage, t_end, peaks) -> str:
+def _format_table(model, speed_kmh, voltage, t_end, peaks, metrics) -> str:
     d = peaks.to_dict()
     lines = [
         f"jaxcrash: {model.name} model, impact at {speed_kmh:g} km/h ({speed_kmh * KMH:.4f} m/s)"
@@ -135,7 +201,21 @@ def _format_table(model, speed_kmh, voltage, t_end, peaks) -> str:
             f"MR energy, paper's definition (max of integral F_MR dx2): {d['mr_energy_paper_J']:.1f} J",
             f"MR net work (integral F_MR d(x2 - x1)):                   {d['mr_work_J']:.4g} J",
         ]
-    lines += ["", f"energy-balance residual: {d['energy_balance_residual']:.2e} of the initial kinetic energy"]
+    lines += ["", "crash-engineering metrics (vehicle body = M3, occupant = M4)"]
+    m = metrics.to_dict()
+    lines += [
+        f"  maximum dynamic crush       {m['max_crush_m']:>10.4f} m",
+        f"  time to stop                {m['time_to_stop_s']:>10.4f} s",
+        f"  rebound velocity            {m['rebound_velocity_ms']:>10.3f} m/s",
+        (f"  occupant 3 ms clip          {m['occupant_clip3ms_ms2']:>10.1f} m/s^2 "
+        f"({m['occupant_clip3ms_ms2'] / G:.1f} g)"),
+        f"  OLC                         {m['olc_ms2']:>10.1f} m/s^2 ({m['olc_ms2'] / G:.1f} g)",
+        f"  ASI (longitudinal)          {m['asi']:>10.3f}",
+    ]
+    lines += [
+        "",
+        f"energy-balance residual: {d['energy_balance_residual']:.2e} of the initial kinetic energy",
+    ]
     return "\n".join(lines)
 
 
@@ -152,16 +232,14 @@ def _write_csv(path: str, trajectory) -> None:
 def _simulate(args) -> int:
     import jaxcrash
 
-    speed_kmh = _parse_speed_kmh(args.speed_kmh)
-    voltage = _number("--voltage", args.voltage)
-    t_end = _number("--t-end", args.t_end)
     n_points = _number("--n-points", args.n_points)
     if not (n_points.is_integer() and n_points >= 2):
         raise UsageError(f"--n-points {args.n_points} is invalid: must be an integer >= 2")
-    model = _build_model(args.model, args.param)
+    model, speed_kmh, voltage, t_end = _scenario(args)
     speed = speed_kmh * KMH
     options = dict(t_end=t_end, preenergised=args.preenergised)
     peaks = jaxcrash.peaks(model, speed, voltage, **options)
+    metrics = jaxcrash.crash_metrics(model, speed, voltage, **options)
     if args.csv or args.plot:
         trajectory = jaxcrash.simulate(model, speed, voltage, n_points=int(n_points), **options)
         if args.csv:
@@ -171,10 +249,48 @@ def _simulate(args) -> int:
 
             plot_kinematics(trajectory, args.plot, title=f"{model.name} model, {speed_kmh:g} km/h")
     if args.json:
-        print(json.dumps(peaks.to_dict(), indent=2))
+        print(json.dumps({**peaks.to_dict(), "crash_metrics": metrics.to_dict()}, indent=2))
     else:
-        print(_format_table(model, speed_kmh, voltage, t_end, peaks))
+        print(_format_table(model, speed_kmh, voltage, t_end, peaks, metrics))
     return 0
+
+
+def _scenario(args):
+    """(model, speed [km/h], voltage [V], t_end [s]) from the common scenario arguments."""
+    speed_kmh = _parse_speed_kmh(args.speed_kmh)
+    voltage = _number("--voltage", args.voltage)
+    t_end = _number("--t-end", args.t_end)
+    return _build_model(args.model, args.param), speed_kmh, voltage, t_end
+
+
+def _report(args) -> int:
+    from ._crash_report import crash_report
+
+    model, speed_kmh, voltage, t_end = _scenario(args)
+    written = crash_report(
+        model, speed_kmh, voltage, args.out, t_end=t_end, preenergised=args.preenergised
+    )
+    print(f"wrote {len(written)} files to {args.out}: " + ", ".join(p.name for p in written))
+    return 0
+
+
+def _reproduce(args) -> int:
+    import time
+
+    from ._reproduce import reproduce
+
+    start = time.perf_counter()
+    written = reproduce(
+        args.out, progress=lambda m: print(f"jaxcrash reproduce: {m}", file=sys.stderr)
+    )
+    print(
+        f"wrote {len(written)} files to {args.out} in {time.perf_counter() - start:.0f} s "
+        "(tables/, figures/, report.md)"
+    )
+    return 0
+
+
+_COMMANDS = {"simulate": _simulate, "report": _report, "reproduce": _reproduce}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,12 +300,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        return _simulate(args)
+        return _COMMANDS[args.command](args)
     except (UsageError, ValueError) as error:
         print(f"jaxcrash: error: {error}", file=sys.stderr)
         return 2
     except OSError as error:
-        print(f"jaxcrash: error: cannot write {error.filename!r}: {error.strerror}", file=sys.stderr)
+        print(
+            f"jaxcrash: error: cannot write {error.filename!r}: {error.strerror}", file=sys.stderr
+        )
         return 2
     except KeyboardInterrupt:
         print("jaxcrash: interrupted", file=sys.stderr)
