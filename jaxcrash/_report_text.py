@@ -26,8 +26,7 @@ class Evidence:
         from ._crash_metrics import time_to_stop
 
         r = results
-        # plausible single changes only: within a factor of 2 of the printed value
-        self.fits = [f for f in r.reconciliation if 0.5 <= f[1] <= 2.0][:3]
+        self.fits = r.reconciliation[:3]  # the plausible single changes, best first
         self.refit = (r.refit_name, r.refit_factor, r.refit_proposed)
         stops = np.asarray(time_to_stop(r.histories.base.t, r.histories.base.v[..., 3]))
         self.base_first_stop = float(stops[0])

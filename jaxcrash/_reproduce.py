@@ -10,9 +10,9 @@ parameters are those printed (docs/model.md).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -55,8 +55,8 @@ def _without_mr(model: ProposedModel) -> ProposedModel:
     )
 
 
-ABLATIONS = (
-    ("base model", lambda m: BaseModel(vehicle=m.vehicle), 0.0),
+ABLATIONS = (  # (label, proposed model -> variant, voltage); the first is the base model
+    ("base model", None, 0.0),
     ("proposed, 2.5 V (the paper's design)", lambda m: m, 2.5),
     ("proposed, 0 V", lambda m: m, 0.0),
     ("proposed without the MR absorber's force", _without_mr, 2.5),
@@ -72,6 +72,19 @@ ABLATIONS = (
         2.5,
     ),
 )
+
+
+def _lanes(batch, index):
+    """Lane(s) `index` (an int or a slice) of every leaf of a batched result."""
+    return jax.tree.map(lambda leaf: leaf[index], batch)
+
+
+def _stack_models(models, repeat: int):
+    """One model whose parameters are batched over lanes: every model's parameters repeated
+    `repeat` times (all models of one class)."""
+    names = [k for k, v in models[0].params().items() if eqx.is_array(v)]
+    stacked = {k: np.repeat([float(m.params()[k]) for m in models], repeat) for k in names}
+    return models[0].with_params(stacked)
 
 
 class Results:
@@ -91,12 +104,18 @@ class Results:
         )
         history = {"t_end": T_END, "n_points": HISTORY_POINTS, **options}
         self.voltage_speed_kmh = self.speeds_kmh[0]
+        # one solve for both proposed-model series (fewer shapes to compile)
+        n = len(speeds)
+        both = simulate(
+            self.proposed_model,
+            np.concatenate([speeds, np.full(len(voltages), self.voltage_speed_kmh * KMH)]),
+            np.concatenate([np.full(n, tables.TABLE_VOLTAGE), np.asarray(voltages)]),
+            **history,
+        )
         self.histories = PaperHistories(
             simulate(self.base_model, speeds, **history),
-            simulate(self.proposed_model, speeds, tables.TABLE_VOLTAGE, **history),
-            simulate(
-                self.proposed_model, self.voltage_speed_kmh * KMH, np.asarray(voltages), **history
-            ),
+            _lanes(both, slice(0, n)),
+            _lanes(both, slice(n, None)),
             self.speeds_kmh,
             self.voltages,
             self.voltage_speed_kmh,
@@ -105,21 +124,35 @@ class Results:
             name: crash_metrics_from_histories(tr.t, tr.x, tr.v, tr.a)
             for name, tr in (("base", self.histories.base), ("proposed", self.histories.speeds))
         }
-        ablation_speeds = np.asarray(self.speeds_kmh) * KMH
-        self.ablations = []
-        for label, make, voltage in ABLATIONS:
-            p = peaks(make(self.proposed_model), ablation_speeds, voltage, **options)
-            self.ablations.append(
-                (label, np.asarray(p.deceleration_ms2)[:, 3], np.asarray(p.displacement_m)[:, 2])
-            )
-
         self.reconciliation = reconcile_base_table4(self.base_model, options)
-        best_name, best_factor, _ = self.reconciliation[0]
+        self.refit_name, self.refit_factor, _ = self.reconciliation[0]
         refit = self.proposed_model.with_params(
-            {best_name: best_factor * float(self.proposed_model.params()[best_name])}
+            {
+                self.refit_name: self.refit_factor
+                * float(self.proposed_model.params()[self.refit_name])
+            }
         )
-        self.refit_name, self.refit_factor = best_name, best_factor
-        self.refit_proposed = peaks(refit, speeds[0], tables.TABLE_VOLTAGE, **options)
+        # every proposed-model variant (ablations and the refit) in one batch
+        variants = [(make(self.proposed_model), v) for _, make, v in ABLATIONS[1:]]
+        variants.append((refit, tables.TABLE_VOLTAGE))
+        batch = _stack_models([m for m, _ in variants], len(speeds))
+        lanes_s = np.tile(speeds, len(variants))
+        lanes_v = np.repeat([v for _, v in variants], len(speeds))
+        p = peaks(batch, lanes_s, lanes_v, **options)
+        decel = np.asarray(p.deceleration_ms2)[:, 3].reshape(len(variants), n)
+        crush = np.asarray(p.displacement_m)[:, 2].reshape(len(variants), n)
+        base = self.grid.base
+        self.ablations = [
+            (
+                ABLATIONS[0][0],
+                np.asarray(base.deceleration_ms2)[:, 3],
+                np.asarray(base.displacement_m)[:, 2],
+            )
+        ]
+        self.ablations += [
+            (label, decel[k], crush[k]) for k, (label, _, _) in enumerate(ABLATIONS[1:])
+        ]
+        self.refit_proposed = _lanes(p, (len(variants) - 1) * n)  # the refit at 35 km/h
 
     # ---- what the report needs -----------------------------------------------------------
 
@@ -143,50 +176,42 @@ class Results:
 def reconcile_base_table4(model: BaseModel, options: dict, speed_kmh: float = 45.0):
     """Which single vehicle parameter, changed alone, best reconciles the base model's peak
     displacements of M1-M3 with Table 4 (at 45 km/h; the base model is linear, so every speed
-    gives the same answer, and 35 km/h holds the misprint). Linearised in log space with
-    forward-mode sensitivities: [(name, factor, worst residual of the three, in %)], best
-    first."""
-    import diffrax as dfx
-    import jax.numpy as jnp
-
-    from ._solve import SolverSettings
-
+    gives the same answer, and 35 km/h holds the misprint). Linearised in log space, the
+    sensitivities by central differences (one batch); only changes within a factor of 2 count
+    as plausible: [(name, factor, worst residual of the three, in %)], best first."""
     names = list(model.param_names())
-    settings = dataclasses.replace(
-        options.get("settings", SolverSettings()), adjoint=dfx.ForwardMode()
-    )
-
-    def log_peaks(log_values):
-        changed = model.with_params(dict(zip(names, jnp.exp(log_values), strict=True)))
-        p = peaks(changed, speed_kmh * KMH, settings=settings)
-        return jnp.log(p.displacement_m[:3])
-
-    log_values = jnp.log(jnp.asarray([float(model.params()[k]) for k in names]))
-    ours = np.exp(np.asarray(log_peaks(log_values)))
+    values = np.array([float(model.params()[k]) for k in names])
+    h = 1e-3  # step in ln(parameter)
+    lanes = [values]
+    for k in range(len(names)):
+        for sign in (1.0, -1.0):
+            changed = values.copy()
+            changed[k] *= np.exp(sign * h)
+            lanes.append(changed)
+    batch = model.with_params(dict(zip(names, np.array(lanes).T, strict=True)))
+    p = peaks(batch, np.full(len(lanes), speed_kmh * KMH), **options)
+    log_x = np.log(np.asarray(p.displacement_m)[:, :3])
     i = paper.SPEEDS_KMH.index(speed_kmh)
     published = np.array([paper.TABLE4_M[(f"M{m}", "base")][i] for m in (1, 2, 3)])
-    target = np.log(published / ours)
-    jac = np.asarray(jax.jacfwd(log_peaks)(log_values))
+    target = np.log(published) - log_x[0]
     fits = []
     for k, name in enumerate(names):
-        e = jac[:, k]
+        e = (log_x[1 + 2 * k] - log_x[2 + 2 * k]) / (2 * h)
         if not np.any(np.abs(e) > 1e-3):
             continue
         change = float(e @ target / (e @ e))
+        if not 0.5 <= np.exp(change) <= 2.0:
+            continue
         residual = 100.0 * float(np.max(np.abs(e * change - target)))
         fits.append((name, float(np.exp(change)), residual))
     return sorted(fits, key=lambda fit: fit[2])
 
 
-def _lane(batch, lane: int):
-    return jax.tree.map(lambda leaf: np.asarray(leaf)[lane], batch)
-
-
 def _peak(results, model, i_speed):
     grid = results.grid
     if model == "base":
-        return _lane(grid.base, i_speed)
-    return _lane(grid.proposed, grid.lane(i_speed, tables.TABLE_VOLTAGE))
+        return _lanes(grid.base, i_speed)
+    return _lanes(grid.proposed, grid.lane(i_speed, tables.TABLE_VOLTAGE))
 
 
 def _reduction(base, proposed):
@@ -198,7 +223,7 @@ def statement_comparisons(results: Results) -> list[dict]:
     r, n = results, len(results.speeds_kmh)
     base = [_peak(r, "base", i) for i in range(n)]
     prop = [_peak(r, "proposed", i) for i in range(n)]
-    at35 = [_lane(r.grid.proposed, r.grid.lane(0, v)) for v in r.voltages]
+    at35 = [_lanes(r.grid.proposed, r.grid.lane(0, v)) for v in r.voltages]
     v4_stop = {  # the occupant's velocity first reaches zero
         name: np.asarray(time_to_stop(tr.t, tr.v[..., 3]))
         for name, tr in (("base", r.histories.base), ("proposed", r.histories.speeds))
