@@ -197,7 +197,7 @@ def simulate(
     return (result, stats) if return_stats else result
 
 
-CRASH_METRICS_POINTS = 3001  # 0.1 ms over the default 0.3 s
+CRASH_METRICS_POINTS = 601  # 0.5 ms over the default 0.3 s
 CRASH_METRICS_CHUNK = 512  # lanes per ensemble: each holds its whole history in memory
 
 
@@ -218,8 +218,10 @@ def crash_metrics(
     `docs/model.md`).
 
     Arguments as for `peaks`; the metrics come from the solution on `n_points` equally spaced
-    times over [0, t_end] (default 0.1 ms apart: the 3 ms and 50 ms windows are resolved to
-    1/30 and 1/500 of their length). Batches run in ensembles of at most 512 lanes unless
+    times over [0, t_end] (default 0.5 ms apart; against a 0.05 ms grid the 3 ms clip is then
+    within 4e-4 relative and the other metrics within 1e-4, and the cost is about a quarter of
+    a 0.1 ms grid's: each saved time costs as much as a few solver steps). Batches run in
+    ensembles of at most 512 lanes unless
     `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
     """
