@@ -128,6 +128,38 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_arguments(one)
     one.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    mc = sub.add_parser(
+        "montecarlo",
+        help="run a Monte Carlo study from a TOML config (resumable, several processes)",
+        description=(
+            "Sample speeds, voltages and any parameters as the TOML config says (schema in "
+            "the README), run them through the batch engine chunk by chunk (every finished "
+            "chunk is written atomically) and write samples.parquet, summary.json and plots "
+            "into DIR. --resume continues an interrupted run from its last complete chunk."
+        ),
+    )
+    mc.add_argument("--config", required=True, metavar="FILE.toml", help="the study's config")
+    mc.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    mc.add_argument(
+        "--chunk-size",
+        metavar="N",
+        help="samples per chunk written to disk (rounded up to a multiple of 512; default 4096)",
+    )
+    mc.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the chunks already in DIR and compute only the missing ones",
+    )
+    mc.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="jax.distributed coordinator (process 0's address) for a run over "
+        "several processes or hosts",
+    )
+    mc.add_argument(
+        "--num-processes", metavar="N", help="processes in the run (with --coordinator)"
+    )
+    mc.add_argument("--process-id", metavar="I", help="this process's index, 0..N-1")
     return parser
 
 
@@ -207,8 +239,10 @@ def _format_table(model, speed_kmh, voltage, t_end, peaks, metrics) -> str:
         f"  maximum dynamic crush       {m['max_crush_m']:>10.4f} m",
         f"  time to stop                {m['time_to_stop_s']:>10.4f} s",
         f"  rebound velocity            {m['rebound_velocity_ms']:>10.3f} m/s",
-        (f"  occupant 3 ms clip          {m['occupant_clip3ms_ms2']:>10.1f} m/s^2 "
-        f"({m['occupant_clip3ms_ms2'] / G:.1f} g)"),
+        (
+            f"  occupant 3 ms clip          {m['occupant_clip3ms_ms2']:>10.1f} m/s^2 "
+            f"({m['occupant_clip3ms_ms2'] / G:.1f} g)"
+        ),
         f"  OLC                         {m['olc_ms2']:>10.1f} m/s^2 ({m['olc_ms2'] / G:.1f} g)",
         f"  ASI (longitudinal)          {m['asi']:>10.3f}",
     ]
@@ -290,7 +324,66 @@ def _reproduce(args) -> int:
     return 0
 
 
-_COMMANDS = {"simulate": _simulate, "report": _report, "reproduce": _reproduce}
+def _whole(flag: str, text, minimum: int) -> int:
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise UsageError(
+            f"{flag} {text!r} is invalid: must be a whole number >= {minimum}"
+        ) from None
+    if value < minimum:
+        raise UsageError(f"{flag} {text!r} is invalid: must be a whole number >= {minimum}")
+    return value
+
+
+def _montecarlo(args) -> int:
+    from ._mc_config import MonteCarloConfig
+    from ._montecarlo import run
+
+    chunk = None if args.chunk_size is None else _whole("--chunk-size", args.chunk_size, 1)
+    process_id, processes, barrier = 0, 1, None
+    if args.coordinator or args.num_processes or args.process_id:
+        if not (args.coordinator and args.num_processes and args.process_id is not None):
+            raise UsageError("--coordinator, --num-processes and --process-id go together")
+        processes = _whole("--num-processes", args.num_processes, 1)
+        process_id = _whole("--process-id", args.process_id, 0)
+        if process_id >= processes:
+            raise UsageError(
+                f"--process-id {process_id} is invalid: must be below --num-processes {processes}"
+            )
+        import jax
+        from jax.experimental import multihost_utils
+
+        jax.distributed.initialize(args.coordinator, num_processes=processes, process_id=process_id)
+
+        def barrier():
+            multihost_utils.sync_global_devices("jaxcrash montecarlo: every chunk written")
+
+    config = MonteCarloConfig.from_file(args.config)  # after jax.distributed: it builds arrays
+    summary = run(
+        config,
+        args.out,
+        chunk_size=chunk,
+        resume=args.resume,
+        process_id=process_id,
+        num_processes=processes,
+        barrier=barrier,
+    )
+    if summary is not None:
+        print(
+            f"jaxcrash montecarlo: {summary['done']:,} samples done, {summary['failed']:,} "
+            f"failed, in {summary['wall_time_s']:.1f} s; results in {args.out} "
+            "(samples.parquet, summary.json, plots)"
+        )
+    return 0
+
+
+_COMMANDS = {
+    "simulate": _simulate,
+    "report": _report,
+    "reproduce": _reproduce,
+    "montecarlo": _montecarlo,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
