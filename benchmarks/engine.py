@@ -618,6 +618,9 @@ def main():
         ),
         "",
     ]
+    monte_carlo = HERE / "MONTECARLO.md"  # written by benchmarks/montecarlo.py
+    if monte_carlo.exists() and not quick:
+        lines += [monte_carlo.read_text()]
     out = HERE / f"RESULTS{suffix}.md"
     out.write_text("\n".join(lines))
     print("\n".join(lines))
