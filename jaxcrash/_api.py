@@ -107,6 +107,11 @@ def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
     return result
 
 
+def _check_n_points(n_points) -> None:
+    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 2:
+        raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
+
+
 def _report_failures(status, raise_on_failure):
     if isinstance(status, jax.core.Tracer):
         return
@@ -186,8 +191,7 @@ def simulate(
     displacements, velocities and accelerations of the four masses, the MR internal variables,
     the stage forces, the cumulative energy of every element and the energy-balance residual.
     """
-    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 2:
-        raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
+    _check_n_points(n_points)
     model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
     ts = jnp.linspace(0.0, t_end, int(n_points))
     result, stats = _run(
@@ -225,8 +229,7 @@ def crash_metrics(
     `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
     """
-    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 2:
-        raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
+    _check_n_points(n_points)
     model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
     if settings.chunk_size is None:
         lanes = shape[0] if shape else 1

@@ -170,6 +170,14 @@ class CrashMetrics(eqx.Module):
 
 
 CRASH_METRIC_NAMES = tuple(CrashMetrics.__dataclass_fields__)
+CRASH_METRIC_UNITS = {
+    "max_crush_m": "m",
+    "time_to_stop_s": "s",
+    "rebound_velocity_ms": "m/s",
+    "occupant_clip3ms_ms2": "m/s^2",
+    "olc_ms2": "m/s^2",
+    "asi": "-",
+}
 
 
 def crash_metrics_from_histories(t, x, v, a, windows=None) -> CrashMetrics:

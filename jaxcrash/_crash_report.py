@@ -9,18 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from ._api import crash_metrics, peaks, simulate
-from ._crash_metrics import CRASH_METRIC_NAMES, G
+from ._crash_metrics import CRASH_METRIC_NAMES, CRASH_METRIC_UNITS, G
 from ._plot import plot_kinematics
 
 KMH = 1.0 / 3.6
-UNITS = {
-    "max_crush_m": "m",
-    "time_to_stop_s": "s",
-    "rebound_velocity_ms": "m/s",
-    "occupant_clip3ms_ms2": "m/s^2",
-    "olc_ms2": "m/s^2",
-    "asi": "-",
-}
 # Cumulative energy of the whole vehicle by element (Trajectory.energy_J keys per group)
 ENERGY_GROUPS = {
     "bumper (c, k)": ("bumper.c", "bumper.k"),
@@ -151,8 +143,10 @@ def _markdown(title: str, doc: dict, plots: list[Path]) -> str:
     if "mr_energy_paper_J" in p:
         lines += [
             "",
-            (f"MR energy, the paper's definition: {p['mr_energy_paper_J'] / 1e3:.3f} kJ; "
-            f"net work done on one absorber: {p['mr_work_J']:.1f} J."),
+            (
+                f"MR energy, the paper's definition: {p['mr_energy_paper_J'] / 1e3:.3f} kJ; "
+                f"net work done on one absorber: {p['mr_work_J']:.1f} J."
+            ),
         ]
     lines += [
         "",
@@ -164,7 +158,7 @@ def _markdown(title: str, doc: dict, plots: list[Path]) -> str:
     for name in CRASH_METRIC_NAMES:
         value = m[name]
         extra = f" ({value / G:.1f} g)" if name in ("olc_ms2", "occupant_clip3ms_ms2") else ""
-        lines.append(f"| {name} | {value:.4g}{extra} | {UNITS[name]} |")
+        lines.append(f"| {name} | {value:.4g}{extra} | {CRASH_METRIC_UNITS[name]} |")
     ke0 = doc["initial_kinetic_energy_J"]
     lines += [
         "",
@@ -177,8 +171,10 @@ def _markdown(title: str, doc: dict, plots: list[Path]) -> str:
         lines.append(f"| {label} | {energy / 1e3:.3f} | {100 * energy / ke0:.2f} |")
     lines += [
         "",
-        (f"Energy-balance residual: {p['energy_balance_residual']:.1e} of the initial "
-        "kinetic energy."),
+        (
+            f"Energy-balance residual: {p['energy_balance_residual']:.1e} of the initial "
+            "kinetic energy."
+        ),
         "",
         "## Plots",
         "",

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import __version__
 from . import _paper as paper
-from ._crash_metrics import CRASH_METRIC_NAMES, G
+from ._crash_metrics import CRASH_METRIC_NAMES, CRASH_METRIC_UNITS, G
 
 THRESHOLD_PCT = 1.0
 
@@ -381,14 +381,6 @@ def _ablation_answer(results) -> str:
 
 def _crash_section(results) -> list[str]:
     speeds = results.speeds_kmh
-    units = {
-        "max_crush_m": "m",
-        "time_to_stop_s": "s",
-        "rebound_velocity_ms": "m/s",
-        "occupant_clip3ms_ms2": "m/s^2",
-        "olc_ms2": "m/s^2",
-        "asi": "-",
-    }
     lines = [
         "## Crash-engineering metrics",
         "",
@@ -409,7 +401,9 @@ def _crash_section(results) -> list[str]:
                 if name in ("olc_ms2", "occupant_clip3ms_ms2"):
                     cell += f" ({v / G:.1f} g)"
                 cells.append(cell)
-            lines.append(f"| {name} [{units[name]}] | {which} | " + " | ".join(cells) + " |")
+            lines.append(
+                f"| {name} [{CRASH_METRIC_UNITS[name]}] | {which} | " + " | ".join(cells) + " |"
+            )
     return lines + [""]
 
 

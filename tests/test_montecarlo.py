@@ -54,20 +54,7 @@ def config_file(tmp_path_factory):
 def reference(config_file, tmp_path_factory):
     """An uninterrupted single-process run, chunks of one ensemble (2 chunk files)."""
     out = tmp_path_factory.mktemp("mc-ref")
-    assert (
-        main(
-            [
-                "montecarlo",
-                "--config",
-                str(config_file),
-                "--out",
-                str(out),
-                "--chunk-size",
-                str(ENSEMBLE),
-            ]
-        )
-        == 0
-    )
+    assert run_mc(config_file, out, "--chunk-size", str(ENSEMBLE)) == 0
     return out
 
 
@@ -87,6 +74,11 @@ def assert_same_results(a: Path, b: Path, exact: bool = False):
             np.testing.assert_array_equal(x, y, err_msg=name)
         else:
             np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-9, err_msg=name)
+
+
+def run_mc(config, out, *extra):
+    """`jaxcrash montecarlo --config CONFIG --out OUT [extra...]` in this process."""
+    return main(["montecarlo", "--config", str(config), "--out", str(out), *map(str, extra)])
 
 
 BASE = {
@@ -240,75 +232,21 @@ def test_identical_across_chunk_sizes_and_after_an_interrupted_run(
     reference, config_file, tmp_path
 ):
     other = tmp_path / "big-chunks"
-    assert (
-        main(
-            [
-                "montecarlo",
-                "--config",
-                str(config_file),
-                "--out",
-                str(other),
-                "--chunk-size",
-                "1024",
-            ]
-        )
-        == 0
-    )
+    assert run_mc(config_file, other, "--chunk-size", "1024") == 0
     assert_same_results(reference, other)
     # an interrupted run: the second chunk never finished (a partial temporary file is left)
     resumed = tmp_path / "resumed"
-    assert (
-        main(
-            [
-                "montecarlo",
-                "--config",
-                str(config_file),
-                "--out",
-                str(resumed),
-                "--chunk-size",
-                str(ENSEMBLE),
-            ]
-        )
-        == 0
-    )
+    assert run_mc(config_file, resumed, "--chunk-size", str(ENSEMBLE)) == 0
     chunk1 = resumed / "chunks" / "chunk-000001.parquet"
     chunk1.unlink()
     (resumed / "samples.parquet").unlink()
     (resumed / "chunks" / "chunk-000001.parquet.tmp-999").write_bytes(b"PAR1 partial")
     first = (resumed / "chunks" / "chunk-000000.parquet").stat().st_mtime_ns
-    assert (
-        main(
-            [
-                "montecarlo",
-                "--config",
-                str(config_file),
-                "--out",
-                str(resumed),
-                "--chunk-size",
-                str(ENSEMBLE),
-                "--resume",
-            ]
-        )
-        == 0
-    )
+    assert run_mc(config_file, resumed, "--chunk-size", str(ENSEMBLE), "--resume") == 0
     assert (resumed / "chunks" / "chunk-000000.parquet").stat().st_mtime_ns == first  # kept
     assert_same_results(reference, resumed, exact=True)
     # resuming with another chunk size would mix two studies: refused before any work
-    assert (
-        main(
-            [
-                "montecarlo",
-                "--config",
-                str(config_file),
-                "--out",
-                str(resumed),
-                "--chunk-size",
-                "1024",
-                "--resume",
-            ]
-        )
-        == 2
-    )
+    assert run_mc(config_file, resumed, "--chunk-size", "1024", "--resume") == 2
 
 
 def _free_port() -> int:
@@ -410,20 +348,7 @@ def test_killed_run_resumes_to_the_same_results(config_file, tmp_path):
     assert len(finished) < 4 and not (killed / "samples.parquet").exists()
     assert main([*args, "--resume"]) == 0
     whole = tmp_path / "whole"
-    assert (
-        main(
-            [
-                "montecarlo",
-                "--config",
-                str(config),
-                "--out",
-                str(whole),
-                "--chunk-size",
-                str(ENSEMBLE),
-            ]
-        )
-        == 0
-    )
+    assert run_mc(config, whole, "--chunk-size", str(ENSEMBLE)) == 0
     assert_same_results(whole, killed)
 
 
@@ -438,7 +363,7 @@ def test_failed_lanes_are_kept_and_counted(tmp_path):
         "[thresholds]\ndeceleration_ms2_M4 = 400.0\n"
     )
     out = tmp_path / "out"
-    assert main(["montecarlo", "--config", str(config), "--out", str(out)]) == 0
+    assert run_mc(config, out) == 0
     t = pq.read_table(out / "samples.parquet")
     assert t.num_rows == 6
     assert np.all(t.column("status").to_numpy() == 3)
