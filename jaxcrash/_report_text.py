@@ -219,8 +219,9 @@ def render(results) -> str:
         ),
         "",
     ]
-    lines += _tables_section(results)
-    lines += _statements_section(results, statement_comparisons(results))
+    evidence = Evidence(results)
+    lines += _tables_section(results, evidence)
+    lines += _statements_section(evidence, statement_comparisons(results))
     lines += _energy_section(results)
     lines += _ablation_section(results)
     lines += _crash_section(results)
@@ -228,13 +229,13 @@ def render(results) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _tables_section(results) -> list[str]:
+def _tables_section(results, ev: Evidence) -> list[str]:
     lines = ["## Tables 4-8 against the published values", ""]
     lines += [
         "| table | values compared with the paper | largest deviation | above 1 % |",
         "|---|---:|---:|---:|",
     ]
-    explained, ev, causes = [], Evidence(results), {}
+    explained, causes = [], {}
     for number, rows in results.table_rows().items():
         compared = [r for r in rows if r["paper_value"] != ""]
         devs = [abs(r["deviation_pct"]) for r in compared]
@@ -264,8 +265,8 @@ def _tables_section(results) -> list[str]:
     return lines + [""]
 
 
-def _statements_section(results, comparisons) -> list[str]:
-    ev, causes = Evidence(results), {}
+def _statements_section(ev: Evidence, comparisons) -> list[str]:
+    causes = {}
     lines = [
         "## Numbers stated in the text",
         "",
