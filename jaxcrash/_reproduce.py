@@ -207,13 +207,6 @@ def reconcile_base_table4(model: BaseModel, options: dict, speed_kmh: float = 45
     return sorted(fits, key=lambda fit: fit[2])
 
 
-def _peak(results, model, i_speed):
-    grid = results.grid
-    if model == "base":
-        return _lanes(grid.base, i_speed)
-    return _lanes(grid.proposed, grid.lane(i_speed, tables.TABLE_VOLTAGE))
-
-
 def _reduction(base, proposed):
     return 100.0 * (base - proposed) / base
 
@@ -221,8 +214,8 @@ def _reduction(base, proposed):
 def statement_comparisons(results: Results) -> list[dict]:
     """Each statement of the paper's text next to the simulator's value(s)."""
     r, n = results, len(results.speeds_kmh)
-    base = [_peak(r, "base", i) for i in range(n)]
-    prop = [_peak(r, "proposed", i) for i in range(n)]
+    base = [tables._peaks_at(r.grid, "base", i)[0] for i in range(n)]
+    prop = [tables._peaks_at(r.grid, "proposed", i)[0] for i in range(n)]
     at35 = [_lanes(r.grid.proposed, r.grid.lane(0, v)) for v in r.voltages]
     v4_stop = {  # the occupant's velocity first reaches zero
         name: np.asarray(time_to_stop(tr.t, tr.v[..., 3]))

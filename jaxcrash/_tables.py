@@ -75,7 +75,8 @@ def table4(grid: PaperGrid) -> list[dict]:
         for model in ("base", "proposed"):
             published = paper.TABLE4_M[(label, model)]
             for i, speed in enumerate(grid.speeds_kmh):
-                value, voltage = _displacement(grid, model, i, mass)
+                p, voltage = _peaks_at(grid, model, i)
+                value = p.displacement_m[mass]
                 rows.append(
                     _row(
                         f"displacement_{label}",
@@ -109,11 +110,6 @@ def _index(peaks, lane):
     import jax
 
     return jax.tree.map(lambda leaf: np.asarray(leaf)[lane], peaks)
-
-
-def _displacement(grid, model, i_speed, mass):
-    p, voltage = _peaks_at(grid, model, i_speed)
-    return p.displacement_m[mass], voltage
 
 
 def _statement(key):
@@ -207,44 +203,49 @@ def _grid_statement(key_speeds, key_voltages, grid, i_speed, voltage):
     return None
 
 
-def table7(grid: PaperGrid) -> list[dict]:
+def _voltage_grid_rows(grid: PaperGrid, specs) -> list[dict]:
+    """Rows over speeds x voltages of the proposed model; `specs`: (quantity, unit, metric of a
+    lane's Peaks, (speed-range statement, voltage-range statement) or None)."""
     rows = []
     for i, speed in enumerate(grid.speeds_kmh):
         for voltage in grid.voltages:
             p = _index(grid.proposed, grid.lane(i, voltage))
-            published = _grid_statement(
-                "mr_force_range_speeds", "mr_force_range_voltages", grid, i, voltage
-            )
-            rows.append(
-                _row("force_mr", "proposed", speed, voltage, p.force_N["mr"], "N", published)
-            )
-            rows.append(
-                _row("force_mr_time", "proposed", speed, voltage, p.force_time_s["mr"], "s")
-            )
+            for quantity, unit, get, statements in specs:
+                published = None
+                if statements is not None:
+                    published = _grid_statement(*statements, grid, i, voltage)
+                rows.append(_row(quantity, "proposed", speed, voltage, get(p), unit, published))
     return rows
+
+
+def table7(grid: PaperGrid) -> list[dict]:
+    return _voltage_grid_rows(
+        grid,
+        (
+            (
+                "force_mr",
+                "N",
+                lambda p: p.force_N["mr"],
+                ("mr_force_range_speeds", "mr_force_range_voltages"),
+            ),
+            ("force_mr_time", "s", lambda p: p.force_time_s["mr"], None),
+        ),
+    )
 
 
 def table8(grid: PaperGrid) -> list[dict]:
-    rows = []
-    for i, speed in enumerate(grid.speeds_kmh):
-        for voltage in grid.voltages:
-            p = _index(grid.proposed, grid.lane(i, voltage))
-            published = _grid_statement(
-                "mr_energy_range_speeds", "mr_energy_range_voltages", grid, i, voltage
-            )
-            rows.append(
-                _row(
-                    "mr_energy_paper",
-                    "proposed",
-                    speed,
-                    voltage,
-                    p.mr_energy_paper_J,
-                    "J",
-                    published,
-                )
-            )
-            rows.append(_row("mr_work", "proposed", speed, voltage, p.mr_work_J, "J"))
-    return rows
+    return _voltage_grid_rows(
+        grid,
+        (
+            (
+                "mr_energy_paper",
+                "J",
+                lambda p: p.mr_energy_paper_J,
+                ("mr_energy_range_speeds", "mr_energy_range_voltages"),
+            ),
+            ("mr_work", "J", lambda p: p.mr_work_J, None),
+        ),
+    )
 
 
 BUILDERS = {4: table4, 5: table5, 6: table6, 7: table7, 8: table8}
