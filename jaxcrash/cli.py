@@ -160,6 +160,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--num-processes", metavar="N", help="processes in the run (with --coordinator)"
     )
     mc.add_argument("--process-id", metavar="I", help="this process's index, 0..N-1")
+    sens = sub.add_parser(
+        "sensitivity",
+        help="gradient and elasticities of one metric with respect to every parameter",
+        description=(
+            "The metric's value, its exact AD gradient with respect to every parameter of every "
+            "group (SI units) and the normalised elasticities d ln(metric) / d ln(parameter), "
+            "largest first. Metric names as in samples.parquet of `jaxcrash montecarlo`, e.g. "
+            "deceleration_ms2_M4, displacement_m_M4, force_N_mr, max_crush_m."
+        ),
+    )
+    _scenario_arguments(sens)
+    sens.add_argument("--metric", required=True, metavar="NAME", help="the metric to differentiate")
+    sens.add_argument(
+        "--json",
+        action="store_true",
+        help='print {"metric", "value", "gradient", "elasticity"} as JSON',
+    )
+    sens.add_argument("--plot", metavar="FILE.png", help="draw a tornado plot of the elasticities")
     return parser
 
 
@@ -378,11 +396,34 @@ def _montecarlo(args) -> int:
     return 0
 
 
+def _sensitivity(args) -> int:
+    from ._sensitivity import plot_tornado, sensitivity
+
+    model, speed_kmh, voltage, t_end = _scenario(args)
+    if t_end != 0.3 or args.preenergised:
+        raise UsageError("sensitivity uses t_end = 0.3 s and u(0) = 0: drop --t-end/--preenergised")
+    result = sensitivity(model, speed_kmh * KMH, voltage, args.metric)
+    if args.plot:
+        plot_tornado(result, args.plot)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(
+        f"jaxcrash sensitivity: {args.metric} = {result['value']:.6g} ({model.name} model, "
+        f"{speed_kmh:g} km/h" + (f", {voltage:g} V)" if model.name == "proposed" else ")")
+    )
+    print(f"{'parameter':<20}{'elasticity':>12}{'gradient':>16}")
+    for name, e in result["elasticity"].items():
+        print(f"{name:<20}{e:>12.4g}{result['gradient'][name]:>16.4g}")
+    return 0
+
+
 _COMMANDS = {
     "simulate": _simulate,
     "report": _report,
     "reproduce": _reproduce,
     "montecarlo": _montecarlo,
+    "sensitivity": _sensitivity,
 }
 
 

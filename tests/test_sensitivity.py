@@ -1,0 +1,81 @@
+"""Local sensitivities: AD gradients of hard peaks and crash metrics against central finite
+differences of the simulator, elasticities, and the command line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import jaxcrash as jc
+from jaxcrash._sensitivity import metric_function, sensitivity
+from jaxcrash.cli import main
+
+KMH = 1.0 / 3.6
+TIGHT = jc.SolverSettings(rtol=1e-9, atol=1e-11)  # finite differences need a smooth simulator
+
+
+@pytest.mark.parametrize(
+    "metric,params",
+    [
+        ("deceleration_ms2_M4", ("absorber.c3", "vehicle.M4", "mr.c1b")),
+        ("force_N_spring", ("absorber.k2", "vehicle.c")),
+        ("mr_energy_paper_J", ("mr.c1b", "vehicle.M2")),
+    ],
+)
+def test_gradient_matches_central_differences(metric, params):
+    model, speed, voltage = jc.ProposedModel(), 56 * KMH, 2.5
+    result = sensitivity(model, speed, voltage, metric, settings=TIGHT)
+    f = metric_function(metric, model)
+    for name in params:
+        value = float(model.params()[name])
+        h = 1e-5 * value
+        plus = float(f(model.with_params({name: value + h}), speed, voltage, TIGHT))
+        minus = float(f(model.with_params({name: value - h}), speed, voltage, TIGHT))
+        fd = (plus - minus) / (2 * h)
+        ad = result["gradient"][name]
+        bound = 2e-4 * abs(fd) + 1e-6 * abs(result["value"]) / value
+        assert abs(ad - fd) <= bound, (metric, name, ad, fd)
+        assert result["elasticity"][name] == pytest.approx(ad * value / result["value"], rel=1e-12)
+
+
+def test_elasticities_sorted_and_every_parameter_present():
+    model = jc.ProposedModel()
+    result = sensitivity(model, 35 * KMH, 2.5, "displacement_m_M4")
+    names = [k for k, v in model.params().items() if not isinstance(v, float)]
+    assert set(result["gradient"]) == set(names)
+    magnitudes = [abs(v) for v in result["elasticity"].values()]
+    assert magnitudes == sorted(magnitudes, reverse=True)
+
+
+def test_cli_json_and_bad_metric(tmp_path, capsys):
+    png = tmp_path / "tornado.png"
+    assert (
+        main(
+            [
+                "sensitivity",
+                "--model",
+                "base",
+                "--speed-kmh",
+                "56",
+                "--metric",
+                "deceleration_ms2_M4",
+                "--json",
+                "--plot",
+                str(png),
+            ]
+        )
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["metric", "value", "gradient", "elasticity"]
+    direct = jc.peaks(jc.BaseModel(), 56 * KMH)
+    assert out["value"] == pytest.approx(float(direct.deceleration_ms2[3]), rel=1e-12)
+    assert png.stat().st_size > 10_000
+    assert main(["sensitivity", "--speed-kmh", "56", "--metric", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "metric 'nope' is not a metric" in err
+    assert main(["sensitivity", "--speed-kmh", "56", "--metric", "max_crush_m"]) == 2
+    assert "not verified yet" in capsys.readouterr().err
+    assert np.isfinite(out["elasticity"]["vehicle.c"])
