@@ -112,6 +112,15 @@ def _check_n_points(n_points) -> None:
         raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
 
 
+def _check_times(times) -> np.ndarray:
+    times = np.asarray(times, dtype=float)
+    if times.ndim != 1 or times.size < 2:
+        raise ValueError(f"times of shape {times.shape} are invalid: need a 1-D array of >= 2")
+    if not np.all(np.isfinite(times)) or times[0] < 0 or np.any(np.diff(times) <= 0):
+        raise ValueError("times are invalid: need finite, strictly increasing values from >= 0 s")
+    return times
+
+
 def _report_failures(status, raise_on_failure):
     if isinstance(status, jax.core.Tracer):
         return
@@ -179,6 +188,7 @@ def simulate(
     *,
     t_end=0.3,
     n_points: int = 601,
+    times=None,
     preenergised: bool = False,
     settings: SolverSettings = DEFAULT_SETTINGS,
     raise_on_failure: bool | None = None,
@@ -186,14 +196,20 @@ def simulate(
 ) -> Trajectory:
     """Time histories of a crash on `n_points` equally spaced times over [0, t_end].
 
-    Arguments as for `peaks`; `n_points` (>= 2) sets the output grid (the solver chooses its own
-    steps; values between them come from its dense interpolation). Returns a `Trajectory`:
+    Arguments as for `peaks`; `n_points` (>= 2) sets the output grid (the solver's steps land
+    on every output time, so no interpolation is involved). `times`: explicit output times [s]
+    instead (1-D, strictly increasing, from >= 0; the solve then ends at the last one and
+    `t_end` is ignored), e.g. a measured pulse's sample times. Returns a `Trajectory`:
     displacements, velocities and accelerations of the four masses, the MR internal variables,
     the stage forces, the cumulative energy of every element and the energy-balance residual.
     """
-    _check_n_points(n_points)
+    if times is None:
+        _check_n_points(n_points)
+    else:
+        times = _check_times(times)
+        t_end = float(times[-1])
     model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
-    ts = jnp.linspace(0.0, t_end, int(n_points))
+    ts = jnp.linspace(0.0, t_end, int(n_points)) if times is None else jnp.asarray(times)
     result, stats = _run(
         _trajectory_chunk, model, speed, voltage, ts, settings, preenergised, shape
     )

@@ -134,6 +134,67 @@ def occupant_load_criterion(t, velocity, displacement) -> jax.Array:
     return (v0[..., 0] - v2) / (t2 - t1[..., 0])
 
 
+def _hermite_interval_max(t0, t1, f0, f1, d0, d1):
+    """Maximum over [t0, t1] of the cubic Hermite interpolant of f with values f0, f1 and
+    derivatives d0, d1 at the ends (endpoints and the critical points of the cubic)."""
+    h = t1 - t0
+    m0, m1 = h * d0, h * d1  # derivatives with respect to s = (t - t0) / h
+
+    def p(s):
+        s2, s3 = s * s, s * s * s
+        return (
+            (2 * s3 - 3 * s2 + 1) * f0
+            + (s3 - 2 * s2 + s) * m0
+            + (-2 * s3 + 3 * s2) * f1
+            + (s3 - s2) * m1
+        )
+
+    # p'(s) = A s^2 + B s + C
+    A = 6 * (f0 - f1) + 3 * (m0 + m1)
+    B = 6 * (f1 - f0) - 4 * m0 - 2 * m1
+    C = m0
+    disc = B * B - 4 * A * C
+    real = disc >= 0
+    root = jnp.sqrt(jnp.where(real, disc, 0.0))
+    q = -0.5 * (B + jnp.where(B >= 0, root, -root))
+    q_safe = jnp.where(q == 0, 1.0, q)
+    a_safe = jnp.where(A == 0, 1.0, A)
+    candidates = [jnp.zeros_like(f0), jnp.ones_like(f0)]
+    for s, ok in ((q / a_safe, real & (A != 0)), (C / q_safe, real & (q != 0))):
+        candidates.append(jnp.where(ok, jnp.clip(s, 0.0, 1.0), 0.0))
+    return jnp.max(jnp.stack([p(s) for s in candidates]), axis=0)
+
+
+def _take(a, index):
+    return jnp.take_along_axis(a, index, -1)[..., 0]
+
+
+def refined_max(t, f, derivative) -> jax.Array:
+    """max over t of f (time axis last) located between the samples: the largest maximum of
+    the cubic Hermite interpolant (values and exact time derivatives at the samples) on the
+    two intervals beside the largest sample. Its error is O(dt^4) in the value and, unlike the
+    largest sample, its gradient with respect to parameters is that of the true maximum to
+    O(dt^3) (the largest sample's is off by O(dt): d f / d p is taken at the wrong time)."""
+    t = jnp.broadcast_to(t, f.shape)
+    n = f.shape[-1]
+    k = jnp.argmax(f, axis=-1)[..., None]
+    best = jnp.max(f, axis=-1)
+    for lo in (jnp.maximum(k - 1, 0), jnp.minimum(k, n - 2)):
+        hi = lo + 1
+        best = jnp.maximum(
+            best,
+            _hermite_interval_max(
+                _take(t, lo),
+                _take(t, hi),
+                _take(f, lo),
+                _take(f, hi),
+                _take(derivative, lo),
+                _take(derivative, hi),
+            ),
+        )
+    return best
+
+
 def _interpolate(t, f, at):
     """f at times `at` (one per lane) by linear interpolation on each lane's grid."""
     index = jnp.clip(jnp.sum(t <= at[..., None], axis=-1), 1, t.shape[-1] - 1)
@@ -188,9 +249,9 @@ def crash_metrics_from_histories(t, x, v, a, windows=None) -> CrashMetrics:
     k_clip, k_asi = (None, None) if windows is None else windows
     t = jnp.broadcast_to(t, x.shape[:-1])
     x_body, v_body, a_body = x[..., BODY], v[..., BODY], a[..., BODY]
-    rebound = jnp.maximum(-jnp.min(v_body, axis=-1), 0.0)
+    rebound = jnp.maximum(refined_max(t, -v_body, -a_body), 0.0)
     return CrashMetrics(
-        max_crush_m=jnp.max(x_body, axis=-1),
+        max_crush_m=refined_max(t, x_body, v_body),
         time_to_stop_s=time_to_stop(t, v_body),
         rebound_velocity_ms=rebound,
         occupant_clip3ms_ms2=clip_deceleration(t, -a[..., OCCUPANT], k=k_clip),

@@ -1,12 +1,13 @@
 """Local sensitivities: the exact AD gradient of one metric with respect to every parameter,
 and the normalised elasticities d ln(metric) / d ln(parameter).
 
-Metric names are the flattened peak-metric names of the Monte Carlo output
-(`deceleration_ms2_M4`, `displacement_m_M4`, `force_N_mr`, `mr_energy_paper_J`, ...). The
-gradient of a hard peak is the derivative at its located maximum (`jaxcrash._tracking`),
-checked against central finite differences in the tests. The crash-engineering metrics are not
-offered yet: their reverse-mode gradients through the saved-history solve differ from finite
-differences by about 0.4 % (max_crush_m against vehicle.c), which is not explained yet.
+Metric names are the flattened metric names of the Monte Carlo output
+(`deceleration_ms2_M4`, `displacement_m_M4`, `force_N_mr`, `mr_energy_paper_J`, ...,
+`max_crush_m`, `occupant_clip3ms_ms2`, ...). The gradient of a hard peak is the derivative at
+its located maximum (`jaxcrash._tracking`); the crash-engineering metrics are differentiated
+through the saved histories they are computed from (maxima located between the samples,
+`jaxcrash._crash_metrics.refined_max`). Both are checked against central finite differences of
+the simulator in the tests.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
-from ._api import peaks
+from ._api import crash_metrics, peaks
 from ._crash_metrics import CRASH_METRIC_NAMES
 from ._solve import DEFAULT_SETTINGS
 
@@ -28,16 +29,14 @@ def metric_names(model) -> list[str]:
     names += [f"force_time_s_{stage}" for stage in model.stage_names]
     if model.name == "proposed":
         names += ["mr_energy_paper_J", "mr_work_J"]
-    return names
+    return names + list(CRASH_METRIC_NAMES)
 
 
 def metric_function(name: str, model):
-    """f(model, speed, voltage, settings) -> the metric (a scalar) for a valid name."""
+    """f(model, speed, voltage, settings) -> the metric for a valid name: a scalar for one
+    scenario, `(N,)` for a batch (speed, voltage or parameters with a leading axis)."""
     if name in CRASH_METRIC_NAMES:
-        raise ValueError(
-            f"metric {name!r}: gradients of the crash-engineering metrics are not "
-            "verified yet; choose a peak metric, e.g. deceleration_ms2_M4"
-        )
+        return lambda m, s, v, st: getattr(crash_metrics(m, s, v, settings=st), name)
     valid = metric_names(model)
     if name not in valid:
         raise ValueError(
@@ -47,7 +46,7 @@ def metric_function(name: str, model):
     for field in _PER_MASS:
         if name.startswith(field + "_M"):
             i = int(name[-1]) - 1
-            return lambda m, s, v, st: getattr(peaks(m, s, v, settings=st), field)[i]
+            return lambda m, s, v, st: getattr(peaks(m, s, v, settings=st), field)[..., i]
     for field in ("force_N", "force_time_s"):
         if name.startswith(field + "_"):
             stage = name[len(field) + 1 :]

@@ -23,6 +23,7 @@ Failures never raise inside the solve: each lane gets a status code
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import math
 
@@ -74,7 +75,8 @@ class SolverSettings(eqx.Module):
       against scipy Radau at rtol 1e-11 (both models, 20-100 km/h, 0 and 2.5 V): 1 gives
       about 1e-5 for twice the steps of 10; 10 gives 6e-5; 30 gives 9e-5
       (`benchmarks/README.md`). Lanes of a larger ensemble share smaller steps and are more
-      accurate.
+      accurate. It applies to peak solves; history solves (`simulate`, `crash_metrics`) step
+      onto every output time and run without it (see `chunk_trajectory`).
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
@@ -285,9 +287,18 @@ def chunk_peaks(model, speed, voltage, t_end, settings, preenergised):
 
 def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
     """One chunk of N lanes: (states (T, state, N) at times `ts`, status (N,), stats). The
-    steps are made to land on every time of `ts`, so no interpolation is involved."""
+    steps are made to land on every time of `ts`, so no interpolation is involved.
+
+    The deceleration error control is off here (it serves the located peaks of `chunk_peaks`):
+    with it, reverse-mode gradients of saved histories were off by up to 0.3 % against
+    forward mode and finite differences (x3 at 0.1 s against vehicle.c, 601 saved times),
+    while storing every step for the backward pass made them exact: the checkpointed
+    backward pass's recomputation of the forward steps does not follow the same steps. Without
+    it they agree to 1e-7 (`tests/test_sensitivity.py`)."""
     lanes = speed.shape[0]
-    solver = settings.resolved_solver(model, lanes)
+    solver = dataclasses.replace(settings, deceleration_tolerance=None).resolved_solver(
+        model, lanes
+    )
     saveat = dfx.SaveAt(ts=ts, solver_state=True)
     solution = _diffeqsolve(
         model, speed, voltage, ts[-1], settings, saveat, solver, preenergised, ts

@@ -22,6 +22,9 @@ TIGHT = jc.SolverSettings(rtol=1e-9, atol=1e-11)  # finite differences need a sm
         ("deceleration_ms2_M4", ("absorber.c3", "vehicle.M4", "mr.c1b")),
         ("force_N_spring", ("absorber.k2", "vehicle.c")),
         ("mr_energy_paper_J", ("mr.c1b", "vehicle.M2")),
+        ("max_crush_m", ("vehicle.c", "vehicle.M3")),
+        ("olc_ms2", ("vehicle.k",)),
+        ("occupant_clip3ms_ms2", ("vehicle.c",)),
     ],
 )
 def test_gradient_matches_central_differences(metric, params):
@@ -38,6 +41,15 @@ def test_gradient_matches_central_differences(metric, params):
         bound = 2e-4 * abs(fd) + 1e-6 * abs(result["value"]) / value
         assert abs(ad - fd) <= bound, (metric, name, ad, fd)
         assert result["elasticity"][name] == pytest.approx(ad * value / result["value"], rel=1e-12)
+
+
+def test_refined_crush_equals_the_located_peak():
+    """max_crush_m is located between the saved samples: it equals the body's (M3) located
+    peak displacement of `peaks`, not the largest sample."""
+    model, speed = jc.ProposedModel(), 56 * KMH
+    crush = float(jc.crash_metrics(model, speed, 2.5, settings=TIGHT).max_crush_m)
+    located = float(jc.peaks(model, speed, 2.5, settings=TIGHT).displacement_m[2])
+    assert crush == pytest.approx(located, abs=1e-9)
 
 
 def test_elasticities_sorted_and_every_parameter_present():
@@ -76,6 +88,4 @@ def test_cli_json_and_bad_metric(tmp_path, capsys):
     assert main(["sensitivity", "--speed-kmh", "56", "--metric", "nope"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "metric 'nope' is not a metric" in err
-    assert main(["sensitivity", "--speed-kmh", "56", "--metric", "max_crush_m"]) == 2
-    assert "not verified yet" in capsys.readouterr().err
     assert np.isfinite(out["elasticity"]["vehicle.c"])

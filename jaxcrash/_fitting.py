@@ -1,0 +1,163 @@
+"""Shared machinery of calibration and design optimisation: bounded design variables and an
+optax minimisation loop.
+
+A bounded variable maps an unconstrained number z to a physical value in [low, high]:
+`low + (high - low) * sigmoid(z)`, or in log space `exp(ln low + (ln high - ln low) *
+sigmoid(z))` for positive quantities spanning a wide range (stiffnesses, dampings, masses). The
+optimiser works on z, so bounds hold exactly at every iterate and the gradients stay finite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounded:
+    """A design variable bounded to [low, high]; `log` maps through log space (low > 0)."""
+
+    name: str
+    low: float
+    high: float
+    log: bool = True
+
+    def __post_init__(self):
+        lo, hi = self.low, self.high
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(
+                f"{self.name}: bounds low = {lo!r}, high = {hi!r} are invalid: need low < high"
+            )
+        if self.log and lo <= 0:
+            raise ValueError(f"{self.name}: low = {lo!r} is invalid in log space: need low > 0")
+
+    def _span(self):
+        if self.log:
+            return math.log(self.low), math.log(self.high)
+        return self.low, self.high
+
+    def to_physical(self, z):
+        """The physical value [the parameter's unit] of the unconstrained z."""
+        a, b = self._span()
+        s = a + (b - a) * jax.nn.sigmoid(z)
+        return jnp.exp(s) if self.log else s
+
+    def to_unconstrained(self, value) -> float:
+        """z for a physical value strictly inside the bounds."""
+        if not (self.low < value < self.high):
+            raise ValueError(
+                f"{self.name}: initial value {value!r} must lie strictly inside "
+                f"[{self.low:g}, {self.high:g}]"
+            )
+        a, b = self._span()
+        s = (math.log(value) if self.log else value) - a
+        return math.log(s / ((b - a) - s))
+
+    def dphysical_dz(self, z) -> float:
+        """d value / d z at z (for propagating uncertainties)."""
+        return float(jax.grad(lambda zz: self.to_physical(zz))(jnp.asarray(z, dtype=float)))
+
+
+@dataclasses.dataclass
+class MinimiseResult:
+    """The minimiser's end point `z`, the loss at every accepted iterate, and its cost."""
+
+    z: jax.Array
+    loss_history: list[float]
+    grad_norm: float
+    steps: int
+    converged: bool
+    wall_s: float
+    loss_evaluations: int = 0
+
+
+def minimise(
+    loss,
+    z0,
+    *,
+    method: str = "lbfgs",
+    max_steps: int = 100,
+    learning_rate: float = 0.05,
+    gtol: float = 1e-8,
+    ftol: float = 1e-12,
+    callback=None,
+) -> MinimiseResult:
+    """Minimise the scalar `loss(z)` over the unconstrained vector `z` with optax.
+
+    `method`: "lbfgs" (`optax.lbfgs` with its zoom line search: the default, for smooth
+    least-squares losses) or "adam" (`optax.adam(learning_rate)`, for noisy or non-smooth
+    objectives). Stops after `max_steps`, when the gradient's infinity norm is below `gtol`,
+    or when the loss changes by less than `ftol` relative over an L-BFGS step. `callback(step,
+    z, loss)` is called after every step (e.g. progress).
+    """
+    z = jnp.asarray(z0, dtype=float)
+    counter = {"calls": 0}
+    if method == "lbfgs":
+        optimizer = optax.lbfgs()
+        value_and_grad = optax.value_and_grad_from_state(loss)
+
+        @eqx.filter_jit
+        def step(z, state):
+            value, grad = value_and_grad(z, state=state)
+            updates, state = optimizer.update(grad, state, z, value=value, grad=grad, value_fn=loss)
+            return optax.apply_updates(z, updates), state, value, grad
+
+    elif method == "adam":
+        optimizer = optax.adam(learning_rate)
+        value_and_grad = jax.value_and_grad(loss)
+
+        @eqx.filter_jit
+        def step(z, state):
+            value, grad = value_and_grad(z)
+            updates, state = optimizer.update(grad, state, z)
+            return optax.apply_updates(z, updates), state, value, grad
+
+    else:
+        raise ValueError(f"method {method!r} is invalid: must be 'lbfgs' or 'adam'")
+    state = optimizer.init(z)
+    history: list[float] = []
+    start = time.perf_counter()
+    converged = False
+    grad_norm = float("inf")
+    best_z, best_loss = z, float("inf")
+    for k in range(max_steps):
+        z_next, state, value, grad = step(z, state)
+        counter["calls"] += 1
+        value = float(value)
+        grad_norm = float(jnp.max(jnp.abs(grad)))
+        if not np.isfinite(value):
+            raise FloatingPointError(
+                f"the loss became non-finite at step {k} (a solve failed); narrow the bounds"
+            )
+        history.append(value)
+        if value < best_loss:
+            best_z, best_loss = z, value
+        if callback is not None:
+            callback(k, z, value)
+        if grad_norm < gtol:
+            converged = True
+            break
+        if (
+            method == "lbfgs"
+            and k > 0
+            and abs(history[-2] - value) <= ftol * max(abs(value), 1e-300)
+        ):
+            converged = True
+            break
+        z = z_next
+    return MinimiseResult(
+        z=best_z,
+        loss_history=history,
+        grad_norm=grad_norm,
+        steps=len(history),
+        converged=converged,
+        wall_s=time.perf_counter() - start,
+        loss_evaluations=counter["calls"],
+    )
