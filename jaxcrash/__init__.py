@@ -20,6 +20,9 @@ from ._api import SimulationError as SimulationError
 from ._api import crash_metrics as crash_metrics
 from ._api import peaks as peaks
 from ._api import simulate as simulate
+from ._control import FeedbackLaw as FeedbackLaw
+from ._control import SemiActiveModel as SemiActiveModel
+from ._control import VoltageSchedule as VoltageSchedule
 from ._crash_metrics import CrashMetrics as CrashMetrics
 from ._metrics import STATUS_MESSAGES as STATUS_MESSAGES
 from ._metrics import Peaks as Peaks
@@ -30,6 +33,7 @@ from ._params import AbsorberParams as AbsorberParams
 from ._params import MRParams as MRParams
 from ._params import VehicleParams as VehicleParams
 from ._solve import SolverSettings as SolverSettings
+from ._surrogates import smooth_max as smooth_max
 from ._tracking import PeakTracking as PeakTracking
 from ._trajectory import Trajectory as Trajectory
 

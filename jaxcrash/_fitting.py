@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._api import SimulationError
+
 
 @dataclasses.dataclass(frozen=True)
 class Bounded:
@@ -65,6 +67,32 @@ class Bounded:
         return float(jax.grad(lambda zz: self.to_physical(zz))(jnp.asarray(z, dtype=float)))
 
 
+def _optimizer(method: str, learning_rate: float):
+    return optax.lbfgs() if method == "lbfgs" else optax.adam(learning_rate)
+
+
+# The steps are jitted at module level with the loss as an argument, so that a loss that is an
+# Equinox module (arrays as fields, e.g. Lagrange multipliers) compiles once for all the
+# minimisations it is used in.
+@eqx.filter_jit
+def _lbfgs_step(loss, learning_rate, z, state):
+    value, grad = optax.value_and_grad_from_state(loss)(z, state=state)
+    updates, state = _optimizer("lbfgs", learning_rate).update(
+        grad, state, z, value=value, grad=grad, value_fn=loss
+    )
+    return optax.apply_updates(z, updates), state, value, grad
+
+
+@eqx.filter_jit
+def _adam_step(loss, learning_rate, z, state):
+    value, grad = jax.value_and_grad(loss)(z)
+    updates, state = _optimizer("adam", learning_rate).update(grad, state, z)
+    return optax.apply_updates(z, updates), state, value, grad
+
+
+_STEPS = {"lbfgs": _lbfgs_step, "adam": _adam_step}
+
+
 @dataclasses.dataclass
 class MinimiseResult:
     """The minimiser's end point `z`, the loss at every accepted iterate, and its cost."""
@@ -75,7 +103,6 @@ class MinimiseResult:
     steps: int
     converged: bool
     wall_s: float
-    loss_evaluations: int = 0
 
 
 def minimise(
@@ -98,29 +125,10 @@ def minimise(
     z, loss)` is called after every step (e.g. progress).
     """
     z = jnp.asarray(z0, dtype=float)
-    counter = {"calls": 0}
-    if method == "lbfgs":
-        optimizer = optax.lbfgs()
-        value_and_grad = optax.value_and_grad_from_state(loss)
-
-        @eqx.filter_jit
-        def step(z, state):
-            value, grad = value_and_grad(z, state=state)
-            updates, state = optimizer.update(grad, state, z, value=value, grad=grad, value_fn=loss)
-            return optax.apply_updates(z, updates), state, value, grad
-
-    elif method == "adam":
-        optimizer = optax.adam(learning_rate)
-        value_and_grad = jax.value_and_grad(loss)
-
-        @eqx.filter_jit
-        def step(z, state):
-            value, grad = value_and_grad(z)
-            updates, state = optimizer.update(grad, state, z)
-            return optax.apply_updates(z, updates), state, value, grad
-
-    else:
+    if method not in _STEPS:
         raise ValueError(f"method {method!r} is invalid: must be 'lbfgs' or 'adam'")
+    optimizer = _optimizer(method, learning_rate)
+    step = _STEPS[method]
     state = optimizer.init(z)
     history: list[float] = []
     start = time.perf_counter()
@@ -128,12 +136,11 @@ def minimise(
     grad_norm = float("inf")
     best_z, best_loss = z, float("inf")
     for k in range(max_steps):
-        z_next, state, value, grad = step(z, state)
-        counter["calls"] += 1
+        z_next, state, value, grad = step(loss, learning_rate, z, state)
         value = float(value)
         grad_norm = float(jnp.max(jnp.abs(grad)))
         if not np.isfinite(value):
-            raise FloatingPointError(
+            raise SimulationError(
                 f"the loss became non-finite at step {k} (a solve failed); narrow the bounds"
             )
         history.append(value)
@@ -159,5 +166,4 @@ def minimise(
         steps=len(history),
         converged=converged,
         wall_s=time.perf_counter() - start,
-        loss_evaluations=counter["calls"],
     )

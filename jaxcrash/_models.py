@@ -98,6 +98,12 @@ class AbstractCrashModel(eqx.Module):
         )
 
     @property
+    def jump_times(self) -> jax.Array | None:
+        """Times [s] where the vector field has a kink or jump (the solver steps onto them),
+        or None: the passive models have none."""
+        return None
+
+    @property
     def voltage_range(self) -> tuple[float, float] | None:
         """Valid applied-voltage range [V], or None where the model has no MR absorber."""
         return None
@@ -254,6 +260,11 @@ class ProposedModel(AbstractCrashModel):
     def voltage_range(self):
         return (self.mr.voltage_min, self.mr.voltage_max)
 
+    def applied_voltage(self, t, y, voltage):
+        """The voltage applied to the coil at time t [s] in state y [V]: `voltage` here; a
+        semi-active model (`jaxcrash.SemiActiveModel`) makes it a control law."""
+        return voltage
+
     def _initialise_internal(self, y0, voltage, preenergised):
         u0 = jnp.asarray(voltage, dtype=y0.dtype) if preenergised else jnp.zeros((), y0.dtype)
         return y0.at[10].set(u0)
@@ -287,14 +298,16 @@ class ProposedModel(AbstractCrashModel):
 
         zn1 = _abs_pow(z, m.n - 1.0)
         dz = -m.gamma * z * jnp.abs(w0) * zn1 - m.beta * w0 * zn1 * jnp.abs(z) + m.A * w0
-        du = -m.eta * (u - voltage)
+        du = -m.eta * (u - self.applied_voltage(t, y, voltage))
 
         c34 = 2.0 * s.c3 + p.c3b
         k23 = 2.0 * s.k2 + p.k2b
         k34 = 2.0 * s.k3 + p.k3b
         a1 = (-(p.c * v1 + p.c1b * (v1 - v2) + p.k1b * (x1 - x2) + p.k * x1) + 2.0 * f_mr) / p.M1
-        a2 = (-(p.c1b * (v2 - v1) + p.c2b * (v2 - v3) + p.k1b * (x2 - x1) + k23 * (x2 - x3))
-              - 2.0 * f_mr) / p.M2
+        a2 = (
+            -(p.c1b * (v2 - v1) + p.c2b * (v2 - v3) + p.k1b * (x2 - x1) + k23 * (x2 - x3))
+            - 2.0 * f_mr
+        ) / p.M2
         a3 = -(c34 * (v3 - v4) + p.c2b * (v3 - v2) + k23 * (x3 - x2) + k34 * (x3 - x4)) / p.M3
         a4 = -(c34 * (v4 - v3) + k34 * (x4 - x3)) / p.M4
         power = (

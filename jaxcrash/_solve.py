@@ -104,7 +104,7 @@ class SolverSettings(eqx.Module):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} {value!r} is invalid: must be finite and > 0")
 
-    def controller(self, n_dynamic: int, step_ts=None) -> dfx.PIDController:
+    def controller(self, n_dynamic: int, step_ts=None, jump_ts=None) -> dfx.PIDController:
         def norm(scaled_error):
             return jnp.sqrt(jnp.max(jnp.mean(scaled_error[:n_dynamic] ** 2, axis=0)))
 
@@ -115,6 +115,7 @@ class SolverSettings(eqx.Module):
             icoeff=self.icoeff,
             norm=norm,
             step_ts=step_ts,
+            jump_ts=jump_ts,
         )
 
     def resolved_solver(self, model, lanes: int) -> dfx.AbstractSolver:
@@ -137,7 +138,7 @@ class SolverSettings(eqx.Module):
         # time: loop over the stages and use a LAPACK LU in the former, unroll the stages and
         # the sparse LU in the latter.
         return LinearImplicitARK(
-            jacobian_pattern(type(model)),
+            jacobian_pattern(type(model), type(getattr(model, "control", None))),
             method=self.method,
             unroll_stages=lanes > 64,
             dense_factor=lanes <= 64,
@@ -186,13 +187,17 @@ def _energy(t, y, args):
 
 
 @functools.cache
-def jacobian_pattern(model_class) -> SparsityPattern:
+def jacobian_pattern(model_class, control_class=type(None)) -> SparsityPattern:
     """Structural non-zeros of the model's Jacobian of the dynamic state, and its columns that
     do not depend on the state, from evaluations at random parameters and random states (exact
-    zeros there are structural; a column equal at every state, signs included, is constant)."""
+    zeros there are structural; a column equal at every state, signs included, is constant).
+    `control_class`: the kind of voltage control of a semi-active model (it adds the state
+    dependences of its law)."""
     rng = np.random.default_rng(0)
     with jax.ensure_compile_time_eval():
-        model = model_class()
+        model = (
+            model_class() if control_class is type(None) else model_class(control=control_class())
+        )
         n = model.n_dynamic
         voltage = 0.5 * sum(model.voltage_range or (0.0, 1.0))
         leaves, treedef = jax.tree.flatten(model)
@@ -254,7 +259,7 @@ def _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preener
         y0=y0,
         args=(model, voltage),
         saveat=saveat,
-        stepsize_controller=settings.controller(model.n_dynamic, step_ts),
+        stepsize_controller=settings.controller(model.n_dynamic, step_ts, model.jump_times),
         max_steps=settings.max_steps,
         adjoint=settings.adjoint,
         throw=False,
