@@ -22,6 +22,12 @@ TABLE4_M = {
     ("M3", "proposed"): (0.4937, 0.6348, 0.9170, 1.1991),
 }
 
+# Table 3 prints the front-structure stiffness k = 48,344.98 N/m; with its first digit read as
+# 7 instead of 4 the base and proposed models reproduce every value of Tables 4 and 6 to
+# 0.02 % and 0.16 % (found by fitting, experiments/calibrate_table4.py): most likely the value
+# the paper's simulations ran with, a misprint in Table 3.
+TABLE3_K_AS_RUN = 78_344.98
+
 # Table 6: peak stage force [N] at 2.5 V, {stage: values at SPEEDS_KMH}
 TABLE6_N = {
     "bumper": (100.24e3, 128.88e3, 186.16e3, 243.44e3),

@@ -28,6 +28,13 @@ class Evidence:
         r = results
         self.fits = r.reconciliation[:3]  # the plausible single changes, best first
         self.refit = (r.refit_name, r.refit_factor, r.refit_proposed)
+        x = np.asarray(r.refit_base.displacement_m)[:, :3]
+        published = np.array(
+            [paper.TABLE4_M[(f"M{m}", "base")] for m in (1, 2, 3)]
+        ).T  # (speeds, masses)
+        deviation = np.abs(x / published - 1)
+        deviation[0, 1] = 0.0  # the 35 km/h M2 misprint
+        self.refit_base_worst = 100.0 * float(deviation.max())
         stops = np.asarray(time_to_stop(r.histories.base.t, r.histories.base.v[..., 3]))
         self.base_first_stop = float(stops[0])
         grid = r.grid
@@ -64,17 +71,20 @@ class Evidence:
         table = [paper.TABLE4_M[(f"M{m}", "proposed")][0] for m in (1, 2, 3)]
         devs = ", ".join(f"{100 * (x[m] / table[m] - 1):+.1f} %" for m in range(3))
         return (
-            f"with {name} x{factor:.3f} the proposed model's M1-M3 at 35 km/h deviate "
-            f"{devs} from Table 4, and M4 peaks at {float(p.displacement_time_s[3]):.4f} s"
+            f"with {name} = {paper.TABLE3_K_AS_RUN:,.2f} N/m (x{factor:.3f}: Table 3's "
+            "48,344.98 with its first digit read as 7) the base model's M1-M3 deviate at most "
+            f"{self.refit_base_worst:.2f} % from Table 4 at every speed (35 km/h M2 aside), the "
+            f"proposed model's M1-M3 at 35 km/h {devs}, and M4 peaks at "
+            f"{float(p.displacement_time_s[3]):.4f} s"
         )
 
 
 PARAMETERS = (
     "parameters, not numerics: the deviation is the same at every speed, and the base model is "
     "linear (its peaks scale exactly with the speed; ours match its exact matrix-exponential "
-    "solution to 1e-6). A single vehicle parameter changed alone reconciles the base model's "
-    "three Table 4 columns: {fits}. The paper's Simulink model most likely ran with vehicle "
-    "parameters other than those its Table 3 prints (the proposed model shares them: {refit})"
+    "solution to 1e-6). Linearised single-parameter changes that come close: {fits}. But one "
+    "misprint explains it all: {refit}. The paper's simulations most likely ran with "
+    "k = 78,344.98 N/m; jaxcrash keeps Table 3 as printed"
 )
 
 

@@ -125,13 +125,12 @@ class Results:
             for name, tr in (("base", self.histories.base), ("proposed", self.histories.speeds))
         }
         self.reconciliation = reconcile_base_table4(self.base_model, options)
-        self.refit_name, self.refit_factor, _ = self.reconciliation[0]
-        refit = self.proposed_model.with_params(
-            {
-                self.refit_name: self.refit_factor
-                * float(self.proposed_model.params()[self.refit_name])
-            }
-        )
+        # The Table 3 misprint hypothesis (vehicle.k as run, see jaxcrash._paper).
+        self.refit_name = "vehicle.k"
+        self.refit_factor = paper.TABLE3_K_AS_RUN / float(self.base_model.vehicle.k)
+        as_run = {"vehicle.k": paper.TABLE3_K_AS_RUN}
+        refit = self.proposed_model.with_params(as_run)
+        self.refit_base = peaks(self.base_model.with_params(as_run), speeds, **options)
         # every proposed-model variant (ablations and the refit) in one batch
         variants = [(make(self.proposed_model), v) for _, make, v in ABLATIONS[1:]]
         variants.append((refit, tables.TABLE_VOLTAGE))
