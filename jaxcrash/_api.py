@@ -23,7 +23,7 @@ from ._crash_metrics import (
     crash_metrics_from_histories,
     window_samples,
 )
-from ._inputs import prepare
+from ._inputs import check_t_end, prepare
 from ._metrics import (
     STATUS_MESSAGES,
     STATUS_OK,
@@ -246,15 +246,15 @@ def crash_metrics(
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
     """
     _check_n_points(n_points)
+    windows = tuple(  # from the Python t_end: under jit, prepare's t_end is traced
+        window_samples(check_t_end(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
+    )
     model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
     if settings.chunk_size is None:
         lanes = shape[0] if shape else 1
         if lanes > CRASH_METRICS_CHUNK:
             settings = dataclasses.replace(settings, chunk_size=CRASH_METRICS_CHUNK)
     ts = jnp.linspace(0.0, t_end, int(n_points))
-    windows = tuple(
-        window_samples(float(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
-    )
     (metrics, status), _ = _run(
         _crash_chunk, model, speed, voltage, (ts, windows), settings, preenergised, shape
     )

@@ -154,8 +154,10 @@ def _hermite_interval_max(t0, t1, f0, f1, d0, d1):
     B = 6 * (f1 - f0) - 4 * m0 - 2 * m1
     C = m0
     disc = B * B - 4 * A * C
-    real = disc >= 0
-    root = jnp.sqrt(jnp.where(real, disc, 0.0))
+    real = disc > 0
+    # sqrt of 1 where there is no real root: sqrt'(0) is infinite, and its product with the
+    # zero cotangent of an unselected candidate would make the gradient NaN.
+    root = jnp.where(real, jnp.sqrt(jnp.where(real, disc, 1.0)), 0.0)
     q = -0.5 * (B + jnp.where(B >= 0, root, -root))
     q_safe = jnp.where(q == 0, 1.0, q)
     a_safe = jnp.where(A == 0, 1.0, A)

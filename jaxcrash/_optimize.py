@@ -341,6 +341,16 @@ def _parts(lagrangian, z):
     return lagrangian.parts(z)
 
 
+@eqx.filter_jit
+def _loss(lagrangian, z):
+    return lagrangian(z)
+
+
+@eqx.filter_jit
+def _loss_and_grad(lagrangian, z):
+    return jax.value_and_grad(lagrangian)(z)
+
+
 def _timed(fn, *args, repeat=3):
     jax.block_until_ready(fn(*args))  # compile
     start = time.perf_counter()
@@ -392,8 +402,8 @@ def optimize(config: OptimizeConfig, out=None, progress=None) -> dict:
     best = {k: np.asarray(v) for k, v in evaluate(config, model, voltages).items()}
     hard_paper = float(np.sum(config.weights * paper["hard_peak"]))
     hard_best = float(np.sum(config.weights * best["hard_peak"]))
-    forward = _timed(eqx.filter_jit(lagrangian), z)
-    gradient = _timed(eqx.filter_jit(jax.value_and_grad(lagrangian)), z)
+    forward = _timed(_loss, lagrangian, z)
+    gradient = _timed(_loss_and_grad, lagrangian, z)
     feasible = all(
         bool(np.all(best[c] <= lim * (1 + 1e-3))) for c, lim in config.constraints.items()
     )

@@ -178,6 +178,48 @@ def build_parser() -> argparse.ArgumentParser:
         help='print {"metric", "value", "gradient", "elasticity"} as JSON',
     )
     sens.add_argument("--plot", metavar="FILE.png", help="draw a tornado plot of the elasticities")
+    cal = sub.add_parser(
+        "calibrate",
+        help="fit model parameters to peak values and time histories (TOML config)",
+        description=(
+            "Fit the parameters the TOML config names (bounded, in log space by default) to "
+            "peak targets and/or time-history CSVs with optax L-BFGS; write fit.json and "
+            "fit.md (fitted values with Gauss-Newton standard errors and correlations, "
+            "targets against the model, loss history, cost of a gradient), loss.png and "
+            "history_<i>.png into DIR. Schema in the README (Calibration)."
+        ),
+    )
+    cal.add_argument("--config", required=True, metavar="FILE.toml", help="the calibration config")
+    cal.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    gsa = sub.add_parser(
+        "gsa",
+        help="global sensitivity: Sobol' indices (SALib) beside AD-gradient DGSM bounds",
+        description=(
+            "Sample SALib's Saltelli design over the inputs the TOML config gives "
+            "distributions (the montecarlo schema plus metrics = [...]; samples = the base "
+            "sample N, a power of 2), run it through the batch engine, and compute Sobol' "
+            "first-order and total indices with confidence intervals, and derivative-based "
+            "global sensitivity measures (DGSM) from batched exact gradients with their "
+            "Poincare upper bounds on the total indices. Writes indices.csv, indices.md, "
+            "gsa.json, design.parquet, gradients.parquet and gsa_<metric>.png into DIR."
+        ),
+    )
+    gsa.add_argument("--config", required=True, metavar="FILE.toml", help="the study's config")
+    gsa.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    opt = sub.add_parser(
+        "optimize",
+        help="optimise the absorber (k2, k3, c3) and the MR voltage or its control law",
+        description=(
+            "Choose absorber parameters and the MR voltage (fixed, one per crash speed, a "
+            "time schedule or a state-feedback law, bounded to the MR range) to minimise the "
+            "occupant's mean peak deceleration or 3 ms clip over the config's crash speeds, "
+            "with limits on crush and strokes (augmented Lagrangian, optax). Writes "
+            "design.json, design.md, convergence.png, per_speed.png (and voltage.png) into "
+            "DIR. Schema in the README (Design optimisation)."
+        ),
+    )
+    opt.add_argument("--config", required=True, metavar="FILE.toml", help="the design config")
+    opt.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
     return parser
 
 
@@ -418,12 +460,50 @@ def _sensitivity(args) -> int:
     return 0
 
 
+def _calibrate(args) -> int:
+    from ._calibrate import calibrate, summary_line
+
+    result, _ = calibrate(
+        args.config, args.out, progress=lambda m: print(f"jaxcrash calibrate: {m}", file=sys.stderr)
+    )
+    print(summary_line(result, args.out))
+    return 0
+
+
+def _gsa(args) -> int:
+    from ._gsa import GSAConfig, run_gsa, summary_line
+
+    config = GSAConfig.from_file(args.config)
+    summary = run_gsa(config, args.out, stream=sys.stderr)
+    print(summary_line(summary, args.out))
+    return 0
+
+
+def _optimize(args) -> int:
+    from ._optimize import OptimizeConfig, optimize
+
+    config = OptimizeConfig.from_file(args.config)
+    summary = optimize(
+        config, args.out, progress=lambda m: print(f"jaxcrash optimize: {m}", file=sys.stderr)
+    )
+    print(
+        f"jaxcrash optimize: objective {summary['objective_ratio']:.4f} of the paper's design "
+        f"({summary['improvement_pct']:.2f} % better), constraints "
+        f"{'met' if summary['feasible'] else 'NOT met'}; results in {args.out} "
+        "(design.json, design.md, plots)"
+    )
+    return 0
+
+
 _COMMANDS = {
     "simulate": _simulate,
     "report": _report,
     "reproduce": _reproduce,
     "montecarlo": _montecarlo,
     "sensitivity": _sensitivity,
+    "calibrate": _calibrate,
+    "gsa": _gsa,
+    "optimize": _optimize,
 }
 
 
