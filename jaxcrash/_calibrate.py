@@ -74,7 +74,6 @@ import dataclasses
 import json
 import math
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -87,14 +86,9 @@ import numpy as np
 from ._api import peaks, simulate
 from ._crash_metrics import CRASH_METRIC_NAMES
 from ._fitting import Bounded, minimise
-from ._mc_config import ConfigError
+from ._mc_config import ConfigError, load_toml
 from ._sensitivity import metric_names
 from ._solve import SolverSettings
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 KMH = 1.0 / 3.6  # m/s per km/h
 RELATIVE_SIGMA = 0.01  # default weighting: 1 % of |value| (targets) or of the RMS (histories)
@@ -146,7 +140,8 @@ def _table(key: str, value, allowed) -> dict:
 
 def peak_metric_names(model) -> list[str]:
     """The metrics a peak target may name: those of `jaxcrash sensitivity` except the
-    crash-engineering metrics (`jaxcrash.crash_metrics` does not trace under `jax.jit` yet)."""
+    crash-engineering metrics (the peak targets share one batched peak solve; a crash metric
+    needs a history solve: give the history itself as a target instead)."""
     return [m for m in metric_names(model) if m not in CRASH_METRIC_NAMES]
 
 
@@ -265,14 +260,7 @@ class CalibrationConfig:
     @classmethod
     def from_file(cls, path) -> CalibrationConfig:
         path = Path(path)
-        try:
-            with open(path, "rb") as handle:
-                raw = tomllib.load(handle)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {str(path)!r} does not exist") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {error}") from None
-        return cls(raw, source=str(path), base_dir=path.parent)
+        return cls(load_toml(path), source=str(path), base_dir=path.parent)
 
     @property
     def sigma_given(self) -> bool:
@@ -377,9 +365,9 @@ class CalibrationConfig:
             metric = spec.get("metric")
             if metric in CRASH_METRIC_NAMES:
                 raise ConfigError(
-                    f"{key}.metric {metric!r}: the crash-engineering metrics cannot be "
-                    "calibration targets yet (jaxcrash.crash_metrics does not trace under jit); "
-                    "use a peak metric or a time history"
+                    f"{key}.metric {metric!r}: the crash-engineering metrics are not "
+                    "calibration targets (the peak targets share one peak solve); use a peak "
+                    "metric or a time history"
                 )
             if metric not in valid:
                 raise ConfigError(

@@ -76,7 +76,19 @@ def clip_deceleration(t, deceleration, window: float = CLIP_WINDOW_S, k=None) ->
     lowest = deceleration[..., :n]
     for i in range(1, k + 1):  # k is a few tens; each slice is a whole-batch operation
         lowest = jnp.minimum(lowest, deceleration[..., i : i + n])
-    return jnp.max(lowest, axis=-1)
+    return _max_by_index(lowest)
+
+
+def _take(a, index):
+    return jnp.take_along_axis(a, index, -1)[..., 0]
+
+
+def _max_by_index(values) -> jax.Array:
+    """The largest entry along the last axis, its gradient going to that entry by index. (The
+    gradient of a max reduction goes to the entries equal to the result; under jit XLA may
+    recompute the entries with another rounding, so that none is equal and the gradient is
+    lost: seen in batched gradients.)"""
+    return _take(values, jnp.argmax(values, axis=-1)[..., None])
 
 
 def _cumulative_trapezoid(t, f):
@@ -92,7 +104,7 @@ def asi_longitudinal(t, acceleration, window: float = ASI_WINDOW_S, k=None) -> j
     k = _concrete_window(t, window) if k is None else k
     integral = _cumulative_trapezoid(t, acceleration)
     mean = (integral[..., k:] - integral[..., :-k]) / (k * _spacing(t)[..., None])
-    return jnp.max(jnp.abs(mean), axis=-1) / ASI_LIMIT_X
+    return _max_by_index(jnp.abs(mean)) / ASI_LIMIT_X
 
 
 def _first_crossing(t, f):
@@ -134,9 +146,10 @@ def occupant_load_criterion(t, velocity, displacement) -> jax.Array:
     return (v0[..., 0] - v2) / (t2 - t1[..., 0])
 
 
-def _hermite_interval_max(t0, t1, f0, f1, d0, d1):
-    """Maximum over [t0, t1] of the cubic Hermite interpolant of f with values f0, f1 and
-    derivatives d0, d1 at the ends (endpoints and the critical points of the cubic)."""
+def _hermite_interval_candidates(t0, t1, f0, f1, d0, d1):
+    """The values of the cubic Hermite interpolant of f on [t0, t1] (values f0, f1 and
+    derivatives d0, d1 at the ends) at the ends and at its critical points inside: its
+    maximum over the interval is the largest of them."""
     h = t1 - t0
     m0, m1 = h * d0, h * d1  # derivatives with respect to s = (t - t0) / h
 
@@ -149,26 +162,28 @@ def _hermite_interval_max(t0, t1, f0, f1, d0, d1):
             + (s3 - s2) * m1
         )
 
-    # p'(s) = A s^2 + B s + C
+    # p'(s) = A s^2 + B s + C. Every division below is by a number that is not negligible
+    # against |B| + |C|: a tiny divisor (a denormal flushed to zero under jit, say) would give an
+    # infinite partial derivative, and its product with the zero cotangent of an unselected
+    # candidate a NaN gradient.
     A = 6 * (f0 - f1) + 3 * (m0 + m1)
     B = 6 * (f1 - f0) - 4 * m0 - 2 * m1
     C = m0
-    disc = B * B - 4 * A * C
-    real = disc > 0
-    # sqrt of 1 where there is no real root: sqrt'(0) is infinite, and its product with the
-    # zero cotangent of an unselected candidate would make the gradient NaN.
+    size = 1e-12 * (jnp.abs(B) + jnp.abs(C))
+    linear = jnp.abs(A) <= size
+    a_safe = jnp.where(linear, 1.0, A)
+    disc = B * B - 4 * a_safe * C
+    real = ~linear & (disc > 0)
     root = jnp.where(real, jnp.sqrt(jnp.where(real, disc, 1.0)), 0.0)
     q = -0.5 * (B + jnp.where(B >= 0, root, -root))
-    q_safe = jnp.where(q == 0, 1.0, q)
-    a_safe = jnp.where(A == 0, 1.0, A)
+    q_ok = real & (jnp.abs(q) > size)
+    q_safe = jnp.where(q_ok, q, 1.0)
+    b_ok = linear & (jnp.abs(B) > size)
+    b_safe = jnp.where(b_ok, B, 1.0)
     candidates = [jnp.zeros_like(f0), jnp.ones_like(f0)]
-    for s, ok in ((q / a_safe, real & (A != 0)), (C / q_safe, real & (q != 0))):
+    for s, ok in ((q / a_safe, real), (C / q_safe, q_ok), (-C / b_safe, b_ok)):
         candidates.append(jnp.where(ok, jnp.clip(s, 0.0, 1.0), 0.0))
-    return jnp.max(jnp.stack([p(s) for s in candidates]), axis=0)
-
-
-def _take(a, index):
-    return jnp.take_along_axis(a, index, -1)[..., 0]
+    return [p(s) for s in candidates]
 
 
 def refined_max(t, f, derivative) -> jax.Array:
@@ -180,21 +195,18 @@ def refined_max(t, f, derivative) -> jax.Array:
     t = jnp.broadcast_to(t, f.shape)
     n = f.shape[-1]
     k = jnp.argmax(f, axis=-1)[..., None]
-    best = jnp.max(f, axis=-1)
+    candidates = [_take(f, k)]
     for lo in (jnp.maximum(k - 1, 0), jnp.minimum(k, n - 2)):
         hi = lo + 1
-        best = jnp.maximum(
-            best,
-            _hermite_interval_max(
-                _take(t, lo),
-                _take(t, hi),
-                _take(f, lo),
-                _take(f, hi),
-                _take(derivative, lo),
-                _take(derivative, hi),
-            ),
+        candidates += _hermite_interval_candidates(
+            _take(t, lo),
+            _take(t, hi),
+            _take(f, lo),
+            _take(f, hi),
+            _take(derivative, lo),
+            _take(derivative, hi),
         )
-    return best
+    return _max_by_index(jnp.stack(candidates, axis=-1))
 
 
 def _interpolate(t, f, at):

@@ -8,10 +8,9 @@ see `jaxcrash._mc_config`) plus
 - `samples`: SALib's base sample N, a power of 2 >= 8; the Saltelli design has N (D + 2)
   runs for D varying inputs (first-order and total indices, no second order);
 - `metrics`: list of peak-metric names (as in `jaxcrash._sensitivity.metric_names`), e.g.
-  `["deceleration_ms2_M4", "displacement_m_M3"]`. The crash-engineering metrics are refused:
-  their batched reverse-mode gradients are not reliable yet (in a 4-lane batch one lane's
-  gradient of `max_crush_m` came out 0 under `jit`, NaN without, against a finite difference
-  of 5.7e-4 m/kg); `displacement_m_M3` is the same maximum crush, located inside the steps;
+  `["deceleration_ms2_M4", "displacement_m_M3"]`: one peak solve and one reverse pass serve
+  all of them. The crash-engineering metrics (a history solve each) are not offered;
+  `displacement_m_M3` is the maximum crush `max_crush_m`, located inside the steps;
 - optional `bootstrap` (resamples for every confidence interval, default 1000) and
   `confidence` (their level, default 0.95).
 
@@ -188,10 +187,9 @@ def _metrics(raw: dict, model) -> list[str]:
     for name in metrics:
         if name in CRASH_METRIC_NAMES:
             raise ConfigError(
-                f"metrics: {name!r} is a crash-engineering metric, whose batched reverse-mode "
-                "gradients are not reliable yet (a lane's can come out 0), so gsa offers the "
-                "peak metrics only; for the crush use displacement_m_M3 (the same maximum of "
-                "M3's displacement, located inside the solver steps)"
+                f"metrics: {name!r} is a crash-engineering metric: gsa offers the peak metrics "
+                "(one peak solve serves them all); for the crush use displacement_m_M3 (the "
+                "same maximum of M3's displacement, located inside the solver steps)"
             )
         if name not in valid:
             raise ConfigError(

@@ -46,7 +46,18 @@ DISTRIBUTIONS = {
 
 
 class ConfigError(ValueError):
-    """An invalid Monte Carlo configuration (the message names the key)."""
+    """An invalid configuration (the message names the key)."""
+
+
+def load_toml(path) -> dict:
+    """The TOML file's contents; a missing or malformed file is one `ConfigError` line."""
+    try:
+        with open(path, "rb") as handle:
+            return tomllib.load(handle)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {error}") from None
 
 
 class Distribution:
@@ -193,14 +204,7 @@ class MonteCarloConfig:
 
     @classmethod
     def from_file(cls, path) -> MonteCarloConfig:
-        try:
-            with open(path, "rb") as handle:
-                raw = tomllib.load(handle)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {str(path)!r} does not exist") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {error}") from None
-        return cls(raw, source=str(path))
+        return cls(load_toml(path), source=str(path))
 
     def fingerprint(self) -> str:
         """A hash of the configuration as written (what a resumed run must match)."""

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -44,14 +43,9 @@ from ._api import simulate
 from ._control import FeedbackLaw, SemiActiveModel, VoltageSchedule
 from ._crash_metrics import clip_deceleration, refined_max, window_samples
 from ._fitting import Bounded, minimise
-from ._mc_config import ConfigError
+from ._mc_config import ConfigError, load_toml
 from ._models import ProposedModel
 from ._surrogates import smooth_max
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 KMH = 1.0 / 3.6
 OBJECTIVES = ("deceleration_ms2_M4", "occupant_clip3ms_ms2")
@@ -208,14 +202,7 @@ class OptimizeConfig:
 
     @classmethod
     def from_file(cls, path) -> OptimizeConfig:
-        try:
-            with open(path, "rb") as handle:
-                raw = tomllib.load(handle)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {str(path)!r} does not exist") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {error}") from None
-        return cls(raw, source=str(path))
+        return cls(load_toml(path), source=str(path))
 
     # ---- design vector -------------------------------------------------------------------
 
@@ -278,11 +265,10 @@ class OptimizeConfig:
 # ---- evaluation ----------------------------------------------------------------------------
 
 
-def evaluate(config: OptimizeConfig, model, voltages, temperature=None) -> dict[str, jax.Array]:
-    """Per-speed objective metric (smooth or hard) and constraint metrics, each (N,)."""
-    temperature = config.temperature if temperature is None else temperature
+def histories(config: OptimizeConfig, model, voltages):
+    """The design's crash histories at every speed of the config (one batched solve)."""
     speeds = jnp.asarray(config.speeds_kmh * KMH)
-    tr = simulate(
+    return simulate(
         model,
         speeds,
         voltages,
@@ -290,6 +276,12 @@ def evaluate(config: OptimizeConfig, model, voltages, temperature=None) -> dict[
         n_points=config.n_points,
         raise_on_failure=False,
     )
+
+
+def evaluate(config: OptimizeConfig, model, voltages, temperature=None) -> dict[str, jax.Array]:
+    """Per-speed objective metric (smooth or hard) and constraint metrics, each (N,)."""
+    temperature = config.temperature if temperature is None else temperature
+    tr = histories(config, model, voltages)
     t = tr.t
     decel = -tr.a[..., 3]
     if config.objective == "occupant_clip3ms_ms2":
@@ -468,8 +460,10 @@ def write(summary: dict, out: Path, config: OptimizeConfig, z) -> None:
     lines = [
         f"# Design optimisation: {config.objective}, voltage mode {config.voltage_mode}",
         "",
-        (f"Speeds {speeds} km/h; objective = weighted mean of the occupant's {what}, relative "
-        "to the paper's design."),
+        (
+            f"Speeds {speeds} km/h; objective = weighted mean of the occupant's {what}, relative "
+            "to the paper's design."
+        ),
         "",
         (
             f"**Objective: {summary['objective_ratio']:.4f} of the paper's design "
@@ -536,15 +530,7 @@ def write(summary: dict, out: Path, config: OptimizeConfig, z) -> None:
 
     if config.voltage_mode in ("schedule", "feedback"):
         model, voltages = config.build(jnp.asarray(z))
-        speeds = jnp.asarray(config.speeds_kmh * KMH)
-        tr = simulate(
-            model,
-            speeds,
-            voltages,
-            t_end=config.t_end,
-            n_points=config.n_points,
-            raise_on_failure=False,
-        )
+        tr = histories(config, model, voltages)
         states = jnp.concatenate([tr.x, tr.v], axis=-1)
         applied = jax.vmap(
             jax.vmap(model.applied_voltage, in_axes=(0, 0, None)), in_axes=(0, 0, 0)

@@ -1,7 +1,9 @@
 """Test configuration: float64 JAX, the tests folder importable (for `reference`), and a
 summary of the worst errors seen against the reference oracle."""
 
+import gc
 import os
+import resource
 import sys
 
 # The scipy oracle does many tiny (8x8, 13x13) linear-algebra operations; OpenBLAS threading
@@ -17,10 +19,23 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 if _HERE not in sys.path:
     sys.path.insert(0, _HERE)
 
+import pytest  # noqa: E402
 import reference  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_code():
+    """Drop every compiled executable after each test module: a long session otherwise keeps
+    them all, and the big reverse-mode compiles of the gradient tests then run with several
+    GB already held (the persistent cache keeps later compiles cheap)."""
+    yield
+    jax.clear_caches()
+    gc.collect()
+
+
 def pytest_terminal_summary(terminalreporter):
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    terminalreporter.write_line(f"peak memory of the test process: {peak:,.0f} MB")
     lines = reference.worst_error_lines()
     if lines:
         terminalreporter.section("worst errors against the reference")

@@ -166,7 +166,7 @@ def _valid(tmp_path):
         (lambda r: r["fit"]["vehicle.M2"].update(initial=450.0), "strictly inside"),
         (lambda r: r["fit"]["vehicle.M2"].update(low=-1.0), "need low > 0"),
         (lambda r: r["targets"][0].update(metric="peak_g"), "targets[0].metric 'peak_g'"),
-        (lambda r: r["targets"][0].update(metric="max_crush_m"), "cannot be calibration targets"),
+        (lambda r: r["targets"][0].update(metric="max_crush_m"), "are not calibration targets"),
         (lambda r: r["targets"][0].update(voltage=2.5), "targets[0].voltage"),
         (lambda r: r["targets"][0].update(sigma=0.0), "targets[0].sigma"),
         (lambda r: r["histories"][0].update(csv="missing.csv"), "does not exist"),

@@ -52,6 +52,24 @@ def test_refined_crush_equals_the_located_peak():
     assert crush == pytest.approx(located, abs=1e-9)
 
 
+def test_batched_crash_metric_gradients_are_per_lane():
+    """Reverse mode through a batch of crash metrics gives every lane its own gradient (once
+    lost in some lanes: XLA recomputed the max candidates with another rounding, see
+    `_crash_metrics._max_by_index`); checked against central differences of the batch."""
+    import jax
+    import jax.numpy as jnp
+
+    model, speeds = jc.ProposedModel(), jnp.array([14.0, 15.0, 16.0, 17.0])
+    masses = jnp.array([70.0, 80.0, 90.0, 100.0])
+
+    def crush(m4):
+        return jc.crash_metrics(model.with_params({"vehicle.M4": m4}), speeds, 2.5).max_crush_m
+
+    grads = jax.grad(lambda m4: jnp.sum(crush(m4)))(masses)
+    fd = (np.asarray(crush(masses + 1e-3)) - np.asarray(crush(masses - 1e-3))) / 2e-3
+    np.testing.assert_allclose(np.asarray(grads), fd, rtol=2e-3)
+
+
 def test_elasticities_sorted_and_every_parameter_present():
     model = jc.ProposedModel()
     result = sensitivity(model, 35 * KMH, 2.5, "displacement_m_M4")
