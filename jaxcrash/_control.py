@@ -38,10 +38,7 @@ class AbstractVoltageControl(eqx.Module):
     """A law giving the fraction of the highest voltage to apply, in [0, 1]."""
 
     def fraction(self, t, y) -> jax.Array:
-        raise NotImplementedError
-
-    def parameters(self) -> dict[str, jax.Array]:
-        """`{name: value}` of the law's tunable leaves (names `control.<name>`)."""
+        """The fraction in [0, 1] at time t [s] in state y."""
         raise NotImplementedError
 
 
@@ -85,9 +82,6 @@ class VoltageSchedule(AbstractVoltageControl):
         levels = jnp.stack(jnp.broadcast_arrays(*self.levels))
         return jnp.interp(t, knots, levels)
 
-    def parameters(self):
-        return {f"level_{i}": level for i, level in enumerate(self.levels)}
-
 
 class FeedbackLaw(AbstractVoltageControl):
     """Fraction `sigmoid(bias + gain_velocity (v2 - v1) / 1 m/s + gain_stroke (x2 - x1) /
@@ -111,13 +105,6 @@ class FeedbackLaw(AbstractVoltageControl):
         velocity = (y[5] - y[4]) / VELOCITY_SCALE_MS
         stroke = (y[1] - y[0]) / STROKE_SCALE_M
         return jax.nn.sigmoid(self.bias + self.gain_velocity * velocity + self.gain_stroke * stroke)
-
-    def parameters(self):
-        return {
-            "bias": self.bias,
-            "gain_velocity": self.gain_velocity,
-            "gain_stroke": self.gain_stroke,
-        }
 
 
 class SemiActiveModel(ProposedModel):
