@@ -138,8 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
             "into DIR. --resume continues an interrupted run from its last complete chunk."
         ),
     )
-    mc.add_argument("--config", required=True, metavar="FILE.toml", help="the study's config")
-    mc.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    _config_arguments(mc, "the study's config")
     mc.add_argument(
         "--chunk-size",
         metavar="N",
@@ -189,8 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
             "history_<i>.png into DIR. Schema in the README (Calibration)."
         ),
     )
-    cal.add_argument("--config", required=True, metavar="FILE.toml", help="the calibration config")
-    cal.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    _config_arguments(cal, "the calibration config")
     gsa = sub.add_parser(
         "gsa",
         help="global sensitivity: Sobol' indices (SALib) beside AD-gradient DGSM bounds",
@@ -204,8 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
             "gsa.json, design.parquet, gradients.parquet and gsa_<metric>.png into DIR."
         ),
     )
-    gsa.add_argument("--config", required=True, metavar="FILE.toml", help="the study's config")
-    gsa.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    _config_arguments(gsa, "the study's config")
     opt = sub.add_parser(
         "optimize",
         help="optimise the absorber (k2, k3, c3) and the MR voltage or its control law",
@@ -218,9 +215,14 @@ def build_parser() -> argparse.ArgumentParser:
             "DIR. Schema in the README (Design optimisation)."
         ),
     )
-    opt.add_argument("--config", required=True, metavar="FILE.toml", help="the design config")
-    opt.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    _config_arguments(opt, "the design config")
     return parser
+
+
+def _config_arguments(parser, what: str) -> None:
+    """--config FILE.toml and --out DIR of the config-driven commands."""
+    parser.add_argument("--config", required=True, metavar="FILE.toml", help=what)
+    parser.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
 
 
 def _scenario_arguments(parser) -> None:
