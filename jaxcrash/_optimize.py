@@ -278,17 +278,16 @@ def histories(config: OptimizeConfig, model, voltages):
     )
 
 
-def evaluate(config: OptimizeConfig, model, voltages, temperature=None) -> dict[str, jax.Array]:
+def evaluate(config: OptimizeConfig, model, voltages) -> dict[str, jax.Array]:
     """Per-speed objective metric (smooth or hard) and constraint metrics, each (N,)."""
-    temperature = config.temperature if temperature is None else temperature
     tr = histories(config, model, voltages)
     t = tr.t
     decel = -tr.a[..., 3]
     if config.objective == "occupant_clip3ms_ms2":
         k = window_samples(config.t_end, config.n_points, 0.003)
         objective = clip_deceleration(t, decel, k=k)
-    elif temperature > 0:
-        objective = smooth_max(decel, temperature)
+    elif config.temperature > 0:
+        objective = smooth_max(decel, config.temperature)
     else:
         objective = jnp.max(decel, axis=-1)
     x, v = tr.x, tr.v
