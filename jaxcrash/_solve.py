@@ -403,8 +403,8 @@ def run_in_chunks(
     chunk_fn, lane_inputs, shared, lanes: int, settings: SolverSettings, sort_keys=()
 ):
     """Evaluate `chunk_fn(lane_inputs, shared)` over `lanes` lanes in ensembles of
-    `chunk_layout(...)` lanes and return its outputs (lane axis first on every leaf),
-    concatenated in the order of the lanes.
+    `chunk_layout(...)` lanes and return its outputs (lane axis first on every leaf), in the
+    order of the lanes.
 
     Every array leaf of `lane_inputs` has the lane axis first; `shared` holds what all lanes
     share. The last ensemble is padded with copies of its last lane (a copy changes neither
@@ -416,24 +416,65 @@ def run_in_chunks(
     are first sorted by `sort_keys` ((lanes,) arrays, the last one first): lanes of one
     ensemble share their steps, and similar lanes need their small steps at the same times
     (sorted by voltage, 20,000 random scenarios took 14 % fewer steps).
+
+    Memory: outside a trace, each ensemble's outputs are written straight into their places
+    in preallocated host arrays, so a batch holds its outputs once (not a list of pieces, their
+    concatenation and its reordering: 1,000,000 lanes would hold about 0.7 GB more).
     """
     devices = tuple(jax.local_devices())
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((lane_inputs, shared))):
-        # Traced (under jit, grad, vmap): one device. The reverse-mode rule of diffrax's
-        # checkpointed loop fails inside `shard_map` (equinox compares the loop's example
-        # arguments with their sharding, which `shard_map` changes).
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((lane_inputs, shared)))
+    if traced:
+        # One device. The reverse-mode rule of diffrax's checkpointed loop fails inside
+        # `shard_map` (equinox compares the loop's example arguments with their sharding,
+        # which `shard_map` changes).
         devices = devices[:1]
     size, n_used = chunk_layout(lanes, settings.chunk_size, len(devices))
     order = _similarity_order(sort_keys, lanes) if settings.chunk_size is None else None
     if order is not None and size < lanes:
         lane_inputs = jax.tree.map(lambda x: x[order] if is_lane_leaf(x) else x, lane_inputs)
-        outputs = run_in_chunks(chunk_fn, lane_inputs, shared, lanes, settings)
-        inverse = np.argsort(order)
-        return jax.tree.map(lambda leaf: leaf[inverse], outputs)
+    else:
+        order = None
+    pieces = _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes, size, devices[:n_used])
+    if traced:
+        outputs = [
+            out if keep is None else jax.tree.map(lambda leaf: leaf[keep], out)  # noqa: B023
+            for _, keep, out in pieces
+        ]
+        out = (
+            outputs[0]
+            if len(outputs) == 1
+            else jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *outputs)
+        )
+        return out if order is None else jax.tree.map(lambda leaf: leaf[np.argsort(order)], out)
+    results = None
+
+    def write(lanes_done, keep, out):
+        nonlocal results
+        out = jax.tree.map(np.asarray, out)
+        if results is None:
+            results = jax.tree.map(
+                lambda leaf: np.empty((lanes,) + leaf.shape[1:], leaf.dtype), out
+            )
+        where = lanes_done if order is None else order[lanes_done]
+        for target, leaf in zip(jax.tree.leaves(results), jax.tree.leaves(out), strict=True):
+            target[where] = leaf if keep is None else leaf[keep]
+
+    pending = None
+    for piece in pieces:  # the next group is dispatched before the last one is waited for
+        if pending is not None:
+            write(*pending)
+        pending = piece
+    write(*pending)
+    return jax.tree.map(jnp.asarray, results)
+
+
+def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devices):
+    """Yield (lane indices, rows to keep, outputs) of every group of ensembles of `size`
+    lanes, one ensemble per device: row `keep[i]` of the outputs is lane `indices[i]` (the
+    other rows are padding; `keep` None: every row is kept)."""
     starts = list(range(0, lanes, size))
-    outputs = []
-    for first in range(0, len(starts), n_used):
-        group = starts[first : first + n_used]
+    for first in range(0, len(starts), len(devices)):
+        group = starts[first : first + len(devices)]
         index = np.concatenate(
             [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in group]
         )
@@ -447,9 +488,4 @@ def run_in_chunks(
         keep = np.concatenate(
             [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
         )
-        if not whole:
-            out = jax.tree.map(lambda leaf: leaf[keep], out)  # noqa: B023
-        outputs.append(out)
-    if len(outputs) == 1:
-        return outputs[0]
-    return jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *outputs)
+        yield index[keep], None if whole else keep, out

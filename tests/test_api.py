@@ -281,6 +281,12 @@ def test_automatic_ensembles_group_similar_lanes_and_keep_the_order(monkeypatch)
         np.testing.assert_allclose(batch.force_N["mr"][i], one.force_N["mr"], rtol=1e-4)
     order = _solve._similarity_order((speeds, volts), 5)
     np.testing.assert_array_equal(order, [1, 4, 2, 3, 0])
+    # Traced model, concrete scenarios: the same sorted ensembles, on one device, gathered
+    # back by jax instead of written into host arrays (compiled differently, so equal to the
+    # tolerances, not bit for bit; a lane out of place would be off by far more).
+    traced = eqx.filter_jit(lambda m: jc.peaks(m, speeds, volts))(model)
+    for field in ("displacement_m", "deceleration_ms2", "force_N"):
+        _close(getattr(traced, field), getattr(batch, field), rtol=1e-4)
 
 
 def test_ensembles_are_independent_and_padding_changes_nothing():
