@@ -197,6 +197,9 @@ def child(spec: dict):
         )
         out = {"seconds": seconds, "compile_s": compile_s, "steps": steps}
         out["vectors"] = vectors.tolist()
+        if spec.get("lsoda"):  # the baseline again, in this process, right after the engine
+            speeds, volts = scenarios(spec["lsoda"])
+            out["lsoda_rate"] = spec["lsoda"] / scipy_run("LSODA", speeds, volts)[0]
     out["devices"] = jax.local_device_count()
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     json.dump(out, sys.stdout)
@@ -207,6 +210,7 @@ def in_child(spec: dict, devices: int) -> dict:
         os.environ,
         XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
         JAXCRASH_HOST_DEVICES=str(devices),
+        JAXCRASH_CACHE="0",  # compile times cold, and compilation's memory in the peak RSS
     )
     cmd = [sys.executable, __file__, "--child", json.dumps(spec)]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
@@ -417,6 +421,7 @@ def main():
     n_engine = 2_000 if quick else 20_000
     n_ref = 8 if quick else 40
     n_lsoda, n_radau, n_naive = (8, 4, 64) if quick else (200, 40, 500)
+    n_lsoda_child = 8 if quick else 100
     wp_lanes = 1_024 if quick else 8_192
     wp_rtols = (1e-5, 1e-6) if quick else (1e-5, 4e-6, 2e-6, 1e-6, 3e-7, 1e-7)
     batch_sizes = (1, 100, 2_000) if quick else (1, 10, 100, 1_000, 10_000, 100_000, 1_000_000)
@@ -476,7 +481,8 @@ def main():
     )
     for label, settings, device_counts in configs:
         for d in device_counts:
-            r = engines[(label, d)] = in_child({"n": n_engine, "settings": settings}, d)
+            spec = {"n": n_engine, "settings": settings, "lsoda": n_lsoda_child}
+            r = engines[(label, d)] = in_child(spec, d)
             add(
                 f"jaxcrash.peaks engine ({label}), {d} device{'s' if d > 1 else ''}",
                 n_engine / r["seconds"],
@@ -539,6 +545,24 @@ def main():
         lines.append(
             f"| {label}, {d} device(s) | {r['compile_s']:.1f} | {r['steps']:.0f} "
             f"| {r['peak_rss_mb']:.0f} |"
+        )
+    lines += [
+        "",
+        (
+            f"The baseline again, in each engine's own process right after its timing (scipy "
+            f"LSODA rtol 1e-6, {n_lsoda_child} scenarios one at a time): the ratio the engine "
+            "issue's floor names. Between runs on this shared machine LSODA's rate varies by "
+            "up to 1.5x, which moves the ratio to the main run's LSODA row by as much."
+        ),
+        "",
+        "| engine | simulations / s | LSODA in the same process [simulations / s] | ratio |",
+        "|---|---:|---:|---:|",
+    ]
+    for (label, d), r in engines.items():
+        rate = n_engine / r["seconds"]
+        lines.append(
+            f"| {label}, {d} device(s) | {rate:,.0f} | {r['lsoda_rate']:,.0f} "
+            f"| {rate / r['lsoda_rate']:.1f}x |"
         )
     speedup = engines[("default", 1)]["seconds"] / engines[("default", 2)]["seconds"]
     lines += ["", f"2-device speed-up (default settings): {speedup:.2f}x.", ""]
