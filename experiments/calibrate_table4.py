@@ -41,7 +41,9 @@ import numpy as np
 
 import jaxcrash as jc
 from jaxcrash import _paper as paper
-from jaxcrash._calibrate import CalibrationConfig, fit, write_outputs
+from jaxcrash._calibrate import write_outputs
+from jaxcrash._calibrate_config import CalibrationConfig
+from jaxcrash._calibrate_fit import fit
 
 MASSES = ("M1", "M2", "M3")
 SINGLES = tuple(f"vehicle.{n}" for n in jc.VehicleParams.names())
