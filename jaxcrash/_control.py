@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._models import ProposedModel
+from ._models import ProposedModel, state_rows
 from ._params import first_bad
 
 STROKE_SCALE_M = 0.1  # the feedback law's stroke unit [m]
@@ -102,8 +102,9 @@ class FeedbackLaw(AbstractVoltageControl):
             setattr(self, name, value)
 
     def fraction(self, t, y):
-        velocity = (y[5] - y[4]) / VELOCITY_SCALE_MS
-        stroke = (y[1] - y[0]) / STROKE_SCALE_M
+        rows = state_rows(y)
+        velocity = (rows[5] - rows[4]) / VELOCITY_SCALE_MS
+        stroke = (rows[1] - rows[0]) / STROKE_SCALE_M
         return jax.nn.sigmoid(self.bias + self.gain_velocity * velocity + self.gain_stroke * stroke)
 
 

@@ -252,7 +252,7 @@ def dense_lu_factor(entries: dict, scale, pattern: SparsityPattern):
 def dense_lu_solve(lu, b: list, pattern: SparsityPattern) -> list:
     """Solve with the factors of `dense_lu_factor` for right-hand side rows `b`."""
     x = jax.vmap(jax.scipy.linalg.lu_solve, in_axes=((0, 0), 0))(lu, jnp.stack(b, axis=-1))
-    return list(jnp.moveaxis(x, -1, 0))
+    return list(jnp.unstack(x, axis=-1))
 
 
 class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
@@ -327,15 +327,16 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
 
     def _implicit_part(self, jac, y_top):
         """J y on the implicit rows, from the sparse entries."""
+        y_rows = jnp.unstack(y_top)
         rows = []
         for i in range(self.pattern.n):
-            terms_i = [jac[(i, j)] * y_top[j] for j in range(self.pattern.n) if (i, j) in jac]
-            rows.append(sum(terms_i) if terms_i else jnp.zeros_like(y_top[0]))
+            terms_i = [jac[(i, j)] * y_rows[j] for j in range(self.pattern.n) if (i, j) in jac]
+            rows.append(sum(terms_i) if terms_i else jnp.zeros_like(y_rows[0]))
         return jnp.stack(rows)
 
     def _stage(self, terms, t, h, y0, args, lu, rhs_top, rhs_bottom):
         tab = _tableau(self.method)
-        top = jnp.stack(self._solve(lu, list(rhs_top)))
+        top = jnp.stack(self._solve(lu, jnp.unstack(rhs_top)))
         k = (top - rhs_top) / (h * tab.gamma)
         return terms.vf(t, jnp.concatenate([top, rhs_bottom]), args), k
 
@@ -394,7 +395,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         rtol, atol = self.rate_tolerance
         rows = np.asarray(self.rate_rows)
         n = self.pattern.n
-        filtered = jnp.stack(self._solve(lu, list(y_error[:n])))
+        filtered = jnp.stack(self._solve(lu, jnp.unstack(y_error[:n])))
         rate_err = self._implicit_part(jac, filtered)[rows]
         err = y_error[rows]
         scale_y = atol + rtol * jnp.maximum(jnp.abs(y0[rows]), jnp.abs(y1[rows]))

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._models import AbstractCrashModel, ProposedModel
+from ._models import AbstractCrashModel, ProposedModel, state_rows
 
 STATUS_OK = 0
 STATUS_MAX_STEPS = 1
@@ -33,7 +33,7 @@ STAGE_ORDER = ProposedModel.stage_names  # every stage; the base model has the f
 def observables(model: AbstractCrashModel, y, voltage) -> jax.Array:
     """The tracked observables of one state, as one 1-D array (layout in the module doc)."""
     forces = model.stage_forces(y, voltage)
-    parts = [y[:4], -model.accelerations(y, voltage)]
+    parts = [jnp.stack(state_rows(y)[:4]), -model.accelerations(y, voltage)]
     for name in model.stage_names:
         parts.append(jnp.stack([forces[name], -forces[name]]))
     if isinstance(model, ProposedModel):

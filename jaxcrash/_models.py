@@ -24,6 +24,14 @@ import jax.numpy as jnp
 from ._params import AbsorberParams, AbstractParams, MRParams, VehicleParams
 
 
+def state_rows(y) -> tuple[jax.Array, ...]:
+    """The entries of a state vector as separate arrays. Read a state through this rather than
+    by indexing: in reverse mode the rows' cotangents are then stacked once, where every
+    `y[i]` would be transposed into a padding of the whole (state, lanes) array, a cost that
+    grows with the square of the state size."""
+    return jnp.unstack(y)
+
+
 def _abs_pow(a, p):
     """|a|**p with finite value and gradients at a = 0 (also with respect to p)."""
     magnitude = jnp.abs(a)
@@ -139,7 +147,7 @@ class AbstractCrashModel(eqx.Module):
 
     def kinetic_energy(self, y) -> jax.Array:
         """Kinetic energy of the four masses [J]."""
-        return 0.5 * jnp.sum(self.masses() * y[4:8] ** 2)
+        return 0.5 * jnp.sum(self.masses() * jnp.stack(state_rows(y)[4:8]) ** 2)
 
     # ---- dynamics and observables -------------------------------------------------------------
 
@@ -164,12 +172,13 @@ class AbstractCrashModel(eqx.Module):
         """
 
     def _dissipated(self, y) -> dict[str, jax.Array]:
-        return dict(zip(self.dissipation_names, y[self.n_dynamic :]))
+        return dict(zip(self.dissipation_names, state_rows(y)[self.n_dynamic :]))
 
-    def _vehicle_damper_power(self, y) -> tuple[jax.Array, ...]:
-        """Power dissipated by the vehicle's own dampers c, c1b, c2b, c3b [W]."""
+    def _vehicle_damper_power(self, rows) -> tuple[jax.Array, ...]:
+        """Power dissipated by the vehicle's own dampers c, c1b, c2b, c3b [W] (`rows`: the
+        state's `state_rows`)."""
         p = self.vehicle
-        v1, v2, v3, v4 = y[4:8]
+        v1, v2, v3, v4 = rows[4:8]
         return (
             p.c * v1**2,
             p.c1b * (v1 - v2) ** 2,
@@ -180,7 +189,7 @@ class AbstractCrashModel(eqx.Module):
     def _vehicle_spring_energy(self, y) -> dict[str, jax.Array]:
         """Elastic energy of the vehicle's own springs k, k1b, k2b, k3b [J]."""
         p = self.vehicle
-        x1, x2, x3, x4 = y[:4]
+        x1, x2, x3, x4 = state_rows(y)[:4]
         return {
             "bumper.k": 0.5 * p.k * x1**2,
             "vehicle.k1b": 0.5 * p.k1b * (x1 - x2) ** 2,
@@ -208,17 +217,19 @@ class BaseModel(AbstractCrashModel):
 
     def vector_field(self, t, y, voltage):
         p = self.vehicle
-        x1, x2, x3, x4, v1, v2, v3, v4 = y[:8]
+        rows = state_rows(y)
+        x1, x2, x3, x4, v1, v2, v3, v4 = rows[:8]
         a1 = -(p.c * v1 + p.c1b * (v1 - v2) + p.k * x1 + p.k1b * (x1 - x2)) / p.M1
         a2 = -(p.c1b * (v2 - v1) + p.c2b * (v2 - v3) + p.k1b * (x2 - x1) + p.k2b * (x2 - x3)) / p.M2
         a3 = -(p.c2b * (v3 - v2) + p.c3b * (v3 - v4) + p.k2b * (x3 - x2) + p.k3b * (x3 - x4)) / p.M3
         a4 = -(p.c3b * (v4 - v3) + p.k3b * (x4 - x3)) / p.M4
-        power = self._vehicle_damper_power(y)
+        power = self._vehicle_damper_power(rows)
         return jnp.stack([v1, v2, v3, v4, a1, a2, a3, a4, *power])
 
     def stage_forces(self, y, voltage):
         p = self.vehicle
-        return {"bumper": 0.5 * (p.c * y[4] + p.k * y[0])}
+        rows = state_rows(y)
+        return {"bumper": 0.5 * (p.c * rows[4] + p.k * rows[0])}
 
     def element_energies(self, y):
         return {**self._dissipated(y), **self._vehicle_spring_energy(y)}
@@ -269,7 +280,7 @@ class ProposedModel(AbstractCrashModel):
         u0 = jnp.asarray(voltage, dtype=y0.dtype) if preenergised else jnp.zeros((), y0.dtype)
         return y0.at[10].set(u0)
 
-    def _mr_internals(self, y):
+    def _mr_internals(self, rows):
         """Internal rates of one MR absorber in the cancellation-free form of the spec.
 
         Returns (w1, w0, alpha, c0, c1, f_mr) with w1 = dy/dt - v1 and w0 = v2 - dy/dt [m/s]
@@ -277,7 +288,7 @@ class ProposedModel(AbstractCrashModel):
         c1 is ~70 c0, so dy/dt - v1 is never formed as a difference of nearly equal numbers.
         """
         m = self.mr
-        x1, x2, v1, v2, yy, z, u = y[0], y[1], y[4], y[5], y[8], y[9], y[10]
+        x1, x2, v1, v2, yy, z, u = (rows[i] for i in (0, 1, 4, 5, 8, 9, 10))
         alpha, c0, c1 = m.coefficients(u)
         total = c0 + c1
         spring0 = m.k0 * (x2 - yy)
@@ -288,13 +299,14 @@ class ProposedModel(AbstractCrashModel):
 
     def mr_force(self, y) -> jax.Array:
         """F_MR of ONE absorber [N] (eq. 8): c1 (dy/dt - v1) + k1 (x2 - x1 - x0)."""
-        return self._mr_internals(y)[-1]
+        return self._mr_internals(state_rows(y))[-1]
 
     def vector_field(self, t, y, voltage):
         p, m, s = self.vehicle, self.mr, self.absorber
-        x1, x2, x3, x4, v1, v2, v3, v4 = y[:8]
-        z, u = y[9], y[10]
-        w1, w0, alpha, c0, c1, f_mr = self._mr_internals(y)
+        rows = state_rows(y)
+        x1, x2, x3, x4, v1, v2, v3, v4 = rows[:8]
+        z, u = rows[9], rows[10]
+        w1, w0, alpha, c0, c1, f_mr = self._mr_internals(rows)
 
         zn1 = _abs_pow(z, m.n - 1.0)
         dz = -m.gamma * z * jnp.abs(w0) * zn1 - m.beta * w0 * zn1 * jnp.abs(z) + m.A * w0
@@ -311,7 +323,7 @@ class ProposedModel(AbstractCrashModel):
         a3 = -(c34 * (v3 - v4) + p.c2b * (v3 - v2) + k23 * (x3 - x2) + k34 * (x3 - x4)) / p.M3
         a4 = -(c34 * (v4 - v3) + k34 * (x4 - x3)) / p.M4
         power = (
-            *self._vehicle_damper_power(y),
+            *self._vehicle_damper_power(rows),
             2.0 * c0 * w0**2,
             2.0 * c1 * w1**2,
             2.0 * alpha * z * w0,
@@ -322,23 +334,25 @@ class ProposedModel(AbstractCrashModel):
 
     def stage_forces(self, y, voltage):
         p, s = self.vehicle, self.absorber
-        x1, x2, x3, x4, v1, v2, v3, v4 = y[:8]
+        rows = state_rows(y)
+        x1, x2, x3, x4, v1, v2, v3, v4 = rows[:8]
         return {
             "bumper": 0.5 * (p.c * v1 + p.k * x1),
-            "mr": self.mr_force(y),
+            "mr": self._mr_internals(rows)[-1],
             "spring": s.k2 * (x3 - x2),
             "piston": s.c3 * (v4 - v3) + s.k3 * (x4 - x3),
         }
 
     def element_energies(self, y):
         m, s = self.mr, self.absorber
-        x1, x2, x3, x4 = y[:4]
+        rows = state_rows(y)
+        x1, x2, x3, x4 = rows[:4]
         energies = self._dissipated(y)
         del energies["mr.paper"]
         return {
             **energies,
             **self._vehicle_spring_energy(y),
-            "mr.k0": m.k0 * (x2 - y[8]) ** 2,
+            "mr.k0": m.k0 * (x2 - rows[8]) ** 2,
             "mr.k1": m.k1 * ((x2 - x1 - m.x0) ** 2 - m.x0**2),
             "spring.k2": s.k2 * (x3 - x2) ** 2,
             "piston.k3": s.k3 * (x4 - x3) ** 2,
@@ -346,7 +360,7 @@ class ProposedModel(AbstractCrashModel):
 
     def mr_energy_paper(self, y) -> jax.Array:
         """The paper's MR energy of one absorber so far, the integral of F_MR dx2 [J]."""
-        return y[self.n_dynamic + self.dissipation_names.index("mr.paper")]
+        return state_rows(y)[self.n_dynamic + self.dissipation_names.index("mr.paper")]
 
     def mr_work(self, y) -> jax.Array:
         """Net work done on ONE absorber so far, the integral of F_MR (v2 - v1) dt [J]:

@@ -177,7 +177,7 @@ def _vector_field(t, y, args):
 def _observe(t, y, args):
     model, voltage = args
     # Rows stacked outside the lane map: (Q, N) in row-major order without a transpose.
-    rows = over_lanes(lambda m, yy, v: tuple(observables(m, yy, v)))(model, y, voltage)
+    rows = over_lanes(lambda m, yy, v: jnp.unstack(observables(m, yy, v)))(model, y, voltage)
     return jnp.stack(rows)
 
 

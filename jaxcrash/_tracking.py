@@ -91,6 +91,9 @@ def hermite_maximum(t0, t1, p0, d0, p1, d1, locate=hermite_location):
     return value, t0 + h * (s - jnp.where(interior, shift, 0.0))
 
 
+ROW_BY_ROW_SIZE = 16_384  # observables x lanes from which maxima are located row by row
+
+
 class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     """Wrap `solver` so that the maxima of `observe(t, y, args)` (a 1-D array) over the accepted
     trajectory, and the largest drift of `invariant(t, y, args)` (a scalar), are tracked.
@@ -163,9 +166,13 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         # of the many uses in the Hermite maximum and recompute it there.
         q1, dq1 = jax.lax.optimization_barrier((q1, dq1))
 
-        # Located row by row: each row's intermediates then stay in cache (over all rows at
-        # once, the location is memory-bound on the materialised (Q, N) intermediates).
+        # Large ensembles are located row by row: each row's intermediates then stay in cache
+        # (over all rows at once, the location is memory-bound on the materialised (Q, N)
+        # intermediates). Small ones at once: a loop over the rows costs more in its
+        # iterations' overhead than it saves.
         def locate(h, p0, d0, p1, d1):
+            if p0.size < ROW_BY_ROW_SIZE:
+                return hermite_location(h, p0, d0, p1, d1)
             return jax.lax.map(lambda rows: hermite_location(h, *rows), (p0, d0, p1, d1))
 
         value, time = hermite_maximum(
