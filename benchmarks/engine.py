@@ -190,7 +190,7 @@ def child(spec: dict):
 
     kind = spec.get("kind", "engine")
     if kind == "gradients":
-        out = gradient_costs(spec["n"])
+        out = gradient_costs(spec["n"], spec.get("jacobian", True))
     else:
         seconds, compile_s, vectors, steps = engine_run(
             spec["n"], settings=spec.get("settings"), warm=spec.get("warm")
@@ -220,10 +220,10 @@ def in_child(spec: dict, devices: int) -> dict:
 # ---- gradients ----------------------------------------------------------------------------------
 
 
-def gradient_costs(n: int) -> dict:
+def gradient_costs(n: int, jacobian: bool = True) -> dict:
     """Reverse-mode gradient of the batch mean of the occupant's peak deceleration with
-    respect to every model parameter, and the forward-mode Jacobian of all peaks with respect
-    to every parameter, each against the forward pass on the same n scenarios."""
+    respect to every model parameter, and (`jacobian`) the forward-mode Jacobian of all peaks
+    with respect to every parameter, each against the forward pass on the same n scenarios."""
     import diffrax as dfx
     import equinox as eqx
     import jax
@@ -261,7 +261,7 @@ def gradient_costs(n: int) -> dict:
 
     fwd, fwd_c = timed(eqx.filter_jit(mean_peak), model)
     rev, rev_c = timed(eqx.filter_jit(eqx.filter_grad(mean_peak)), model)
-    jac, jac_c = timed(jax.jit(jax.jacfwd(all_peaks)), values)
+    jac, jac_c = timed(jax.jit(jax.jacfwd(all_peaks)), values) if jacobian else (None, None)
     return {
         "n": n,
         "parameters": len(names),
@@ -426,6 +426,7 @@ def main():
     wp_rtols = (1e-5, 1e-6) if quick else (1e-5, 4e-6, 2e-6, 1e-6, 3e-7, 1e-7)
     batch_sizes = (1, 100, 2_000) if quick else (1, 10, 100, 1_000, 10_000, 100_000, 1_000_000)
     grad_lanes = 8 if quick else 256
+    grad_lanes_large = 64 if quick else 4_096  # reverse mode only: the work per kernel dominates
     suffix = "-quick" if quick else ""
 
     refs = references(n_ref)
@@ -509,6 +510,7 @@ def main():
         HERE / f"throughput-vs-batch{suffix}.png",
     )
     grads = in_child({"kind": "gradients", "n": grad_lanes}, 2)
+    grads_large = in_child({"kind": "gradients", "n": grad_lanes_large, "jacobian": False}, 2)
     startup = cli_startup()
     flops = flops_per_lane_step()
 
@@ -595,25 +597,33 @@ def main():
         "## Gradients",
         "",
         (
-            f"{g['n']} scenarios, all {g['parameters']} model parameters; every call is traced "
-            "(`jax.jit`), so it runs on one device."
+            f"All {g['parameters']} model parameters; every call is traced (`jax.jit`), so it "
+            "runs on one device. Best of 3 after compilation."
         ),
         "",
-        "| computation | wall time [s] | ratio to forward | compile [s] |",
-        "|---|---:|---:|---:|",
-        (
-            f"| forward: batch mean of the occupant's peak deceleration | {g['forward_s']:.3f} | 1.0x "
-            f"| {g['compile_s']['forward']:.1f} |"
-        ),
-        (
-            f"| reverse-mode gradient of it (recursive checkpointing) | {g['reverse_s']:.3f} "
-            f"| {g['reverse_s'] / g['forward_s']:.1f}x | {g['compile_s']['reverse']:.1f} |"
-        ),
-        (
-            f"| forward-mode Jacobian: {g['peaks']} peaks x {g['parameters']} parameters per scenario "
-            f"(`jax.jacfwd`, `diffrax.ForwardMode`) | {g['jacfwd_s']:.3f} "
-            f"| {g['jacfwd_s'] / g['forward_s']:.1f}x | {g['compile_s']['jacfwd']:.1f} |"
-        ),
+        "| scenarios | computation | wall time [s] | ratio to forward | compile [s] |",
+        "|---:|---|---:|---:|---:|",
+    ]
+    for g in (grads, grads_large):
+        lines += [
+            (
+                f"| {g['n']:,} | forward: batch mean of the occupant's peak deceleration "
+                f"| {g['forward_s']:.3f} | 1.0x | {g['compile_s']['forward']:.1f} |"
+            ),
+            (
+                f"| {g['n']:,} | reverse-mode gradient of it (recursive checkpointing) "
+                f"| {g['reverse_s']:.3f} | {g['reverse_s'] / g['forward_s']:.1f}x "
+                f"| {g['compile_s']['reverse']:.1f} |"
+            ),
+        ]
+        if g["jacfwd_s"] is not None:
+            lines.append(
+                f"| {g['n']:,} | forward-mode Jacobian: {g['peaks']} peaks x {g['parameters']} "
+                f"parameters per scenario (`jax.jacfwd`, `diffrax.ForwardMode`) "
+                f"| {g['jacfwd_s']:.3f} | {g['jacfwd_s'] / g['forward_s']:.1f}x "
+                f"| {g['compile_s']['jacfwd']:.1f} |"
+            )
+    lines += [
         "",
         "## Start-up of `jaxcrash simulate` (new process, wall time)",
         "",

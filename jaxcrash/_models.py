@@ -281,7 +281,8 @@ class ProposedModel(AbstractCrashModel):
         return y0.at[10].set(u0)
 
     def _mr_internals(self, rows):
-        """Internal rates of one MR absorber in the cancellation-free form of the spec.
+        """Internal rates of one MR absorber in the cancellation-free form of the spec, from
+        the state's `state_rows`.
 
         Returns (w1, w0, alpha, c0, c1, f_mr) with w1 = dy/dt - v1 and w0 = v2 - dy/dt [m/s]
         and f_mr the force of ONE absorber [N] (eq. 8): c1 (dy/dt - v1) + k1 (x2 - x1 - x0).
