@@ -107,3 +107,32 @@ def test_cli_json_and_bad_metric(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "metric 'nope' is not a metric" in err
     assert np.isfinite(out["elasticity"]["vehicle.c"])
+
+
+@pytest.mark.parametrize("model", [jc.BaseModel(), jc.ProposedModel()], ids=lambda m: m.name)
+def test_reverse_mode_stacks_the_state_cotangents_instead_of_padding_them(model):
+    # The reverse pass of the right-hand side, the observables and the energy, as the engine
+    # evaluates them over lanes. Reading a state entry by indexing transposes into a padding
+    # of the whole (state, lanes) array: one per entry read, which made gradients cost 12-14x
+    # the forward pass (benchmarks/README.md). Read through jnp.unstack, the cotangents are
+    # stacked once. One padding remains: the accelerations' slice of the right-hand side.
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcrash import _solve
+
+    lanes = 3
+    y = jnp.ones((model.state_size, lanes))
+    args = (model, jnp.ones(lanes))
+
+    def total(y):
+        return sum(
+            jnp.sum(f(0.0, y, args))
+            for f in (_solve._vector_field, _solve._observe, _solve._energy)
+        )
+
+    text = str(jax.make_jaxpr(jax.grad(total))(y))
+    assert len(re.findall(r"\bpad\[", text)) <= 1
+    assert "unstack" in text
