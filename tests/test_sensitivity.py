@@ -113,7 +113,7 @@ def test_cli_json_and_bad_metric(tmp_path, capsys):
 def test_reverse_mode_stacks_the_state_cotangents_instead_of_padding_them(model):
     # The reverse pass of the right-hand side, the observables and the energy, as the engine
     # evaluates them over lanes. Reading a state entry by indexing transposes into a padding
-    # of the whole (state, lanes) array: one per entry read, which made gradients cost 12-14x
+    # of the whole (state, lanes) array: one per entry read, which made gradients cost 12-18x
     # the forward pass (benchmarks/README.md). Read through jnp.unstack, the cotangents are
     # stacked once. One padding remains: the accelerations' slice of the right-hand side.
     import re
