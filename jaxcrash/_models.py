@@ -171,8 +171,9 @@ class AbstractCrashModel(eqx.Module):
         Together with `kinetic_energy` they sum to the initial kinetic energy.
         """
 
-    def _dissipated(self, y) -> dict[str, jax.Array]:
-        return dict(zip(self.dissipation_names, state_rows(y)[self.n_dynamic :]))
+    def _dissipated(self, rows) -> dict[str, jax.Array]:
+        """The energy accumulators by element [J] (`rows`: the state's `state_rows`)."""
+        return dict(zip(self.dissipation_names, rows[self.n_dynamic :]))
 
     def _vehicle_damper_power(self, rows) -> tuple[jax.Array, ...]:
         """Power dissipated by the vehicle's own dampers c, c1b, c2b, c3b [W] (`rows`: the
@@ -186,10 +187,11 @@ class AbstractCrashModel(eqx.Module):
             p.c3b * (v3 - v4) ** 2,
         )
 
-    def _vehicle_spring_energy(self, y) -> dict[str, jax.Array]:
-        """Elastic energy of the vehicle's own springs k, k1b, k2b, k3b [J]."""
+    def _vehicle_spring_energy(self, rows) -> dict[str, jax.Array]:
+        """Elastic energy of the vehicle's own springs k, k1b, k2b, k3b [J] (`rows`: the
+        state's `state_rows`)."""
         p = self.vehicle
-        x1, x2, x3, x4 = state_rows(y)[:4]
+        x1, x2, x3, x4 = rows[:4]
         return {
             "bumper.k": 0.5 * p.k * x1**2,
             "vehicle.k1b": 0.5 * p.k1b * (x1 - x2) ** 2,
@@ -232,7 +234,8 @@ class BaseModel(AbstractCrashModel):
         return {"bumper": 0.5 * (p.c * rows[4] + p.k * rows[0])}
 
     def element_energies(self, y):
-        return {**self._dissipated(y), **self._vehicle_spring_energy(y)}
+        rows = state_rows(y)
+        return {**self._dissipated(rows), **self._vehicle_spring_energy(rows)}
 
 
 class ProposedModel(AbstractCrashModel):
@@ -348,11 +351,11 @@ class ProposedModel(AbstractCrashModel):
         m, s = self.mr, self.absorber
         rows = state_rows(y)
         x1, x2, x3, x4 = rows[:4]
-        energies = self._dissipated(y)
+        energies = self._dissipated(rows)
         del energies["mr.paper"]
         return {
             **energies,
-            **self._vehicle_spring_energy(y),
+            **self._vehicle_spring_energy(rows),
             "mr.k0": m.k0 * (x2 - rows[8]) ** 2,
             "mr.k1": m.k1 * ((x2 - x1 - m.x0) ** 2 - m.x0**2),
             "spring.k2": s.k2 * (x3 - x2) ** 2,
