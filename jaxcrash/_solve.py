@@ -47,6 +47,23 @@ from ._metrics import (
 )
 from ._tracking import PeakTracking, TrackedMaxima, tracked_result
 
+SMALL_ENSEMBLE = 64  # lanes up to which an ensemble is compiled for a short compile
+
+# XLA options of the small ensembles' compilations on the CPU: XLA's older loop emitters and no
+# LLVM optimisation halve the compile of a one-lane solve (7.8 s -> 3.8 s cold, the bulk of a
+# cold `jaxcrash simulate`), for a run time within 15 % at up to 64 lanes
+# (`benchmarks/README.md`). Large ensembles keep XLA's defaults: they run about 8 % faster.
+SMALL_ENSEMBLE_CPU_OPTIONS = {
+    "xla_cpu_use_fusion_emitters": False,
+    "xla_backend_optimization_level": 0,
+}
+
+
+def _compile_options(devices) -> dict | None:
+    """XLA options of a small compilation on `devices`: `SMALL_ENSEMBLE_CPU_OPTIONS` on the
+    CPU, None (XLA's defaults) elsewhere."""
+    return SMALL_ENSEMBLE_CPU_OPTIONS if all(d.platform == "cpu" for d in devices) else None
+
 
 class SolverSettings(eqx.Module):
     """How crashes are integrated.
@@ -137,11 +154,12 @@ class SolverSettings(eqx.Module):
         # Small ensembles (single scenarios) are dominated by compile time, large ones by run
         # time: loop over the stages and use a LAPACK LU in the former, unroll the stages and
         # the sparse LU in the latter.
+        small = lanes <= SMALL_ENSEMBLE
         return LinearImplicitARK(
             jacobian_pattern(type(model), type(getattr(model, "control", None))),
             method=self.method,
-            unroll_stages=lanes > 64,
-            dense_factor=lanes <= 64,
+            unroll_stages=not small,
+            dense_factor=small,
             rate_tolerance=None if self.deceleration_tolerance is None else (self.rtol, self.atol),
             rate_factor=self.deceleration_tolerance or 1.0,
             rate_rows=(4, 5, 6, 7),  # the velocities: their rates are the decelerations
@@ -194,28 +212,35 @@ def jacobian_pattern(model_class, control_class=type(None)) -> SparsityPattern:
     `control_class`: the kind of voltage control of a semi-active model (it adds the state
     dependences of its law)."""
     rng = np.random.default_rng(0)
-    with jax.ensure_compile_time_eval():
+    with jax.ensure_compile_time_eval():  # called while a solve is traced: build it concretely
         model = (
             model_class() if control_class is type(None) else model_class(control=control_class())
         )
-        n = model.n_dynamic
-        voltage = 0.5 * sum(model.voltage_range or (0.0, 1.0))
-        leaves, treedef = jax.tree.flatten(model)
-        factors = [rng.uniform(0.5, 2.0) for _ in leaves]
-        states = rng.normal(size=(8, model.state_size))
+    n = model.n_dynamic
+    voltage = 0.5 * sum(model.voltage_range or (0.0, 1.0))
+    arrays, static = eqx.partition(model, eqx.is_array)
+    arrays = jax.tree.map(  # on the host: eager JAX operations would each be compiled
+        lambda leaf: (
+            np.where(np.asarray(leaf) == 0, 1.0, np.asarray(leaf)) * rng.uniform(0.5, 2.0)
+            if eqx.is_inexact_array(leaf)
+            else np.asarray(leaf)
+        ),
+        arrays,
+    )
+    states = rng.normal(size=(8, model.state_size))
 
-        @jax.jit  # one compile, not one per operation
-        def jacobians(states):
-            scaled = [
-                jnp.where(leaf == 0, 1.0, leaf) * f if eqx.is_inexact_array(leaf) else leaf
-                for leaf, f in zip(leaves, factors, strict=True)
-            ]
-            m = jax.tree.unflatten(treedef, scaled)
-            return jax.vmap(jax.jacfwd(lambda yy: m.vector_field(0.0, yy, voltage)))(states)
+    def jacobians(arrays, states):
+        m = eqx.combine(arrays, static)
+        return jax.vmap(jax.jacfwd(lambda yy: m.vector_field(0.0, yy, voltage)))(states)
 
-        jacs = np.asarray(jacobians(states))[:, :n, :n]
-        constant = [j for j in range(n) if np.all(jacs[:, :, j] == jacs[0, :, j])]
-        return SparsityPattern.of(jacs[0], constant)
+    # Compiled explicitly and called on concrete arrays: it runs now, even while a solve is
+    # being traced, as one executable (traced under `ensure_compile_time_eval`, each of its
+    # operations on constants would be compiled and run on its own).
+    options = _compile_options(jax.devices()[:1])
+    compiled = jax.jit(jacobians, compiler_options=options).lower(arrays, states).compile()
+    jacs = np.asarray(compiled(arrays, states))[:, :n, :n]
+    constant = [j for j in range(n) if np.all(jacs[:, :, j] == jacs[0, :, j])]
+    return SparsityPattern.of(jacs[0], constant)
 
 
 # ---- one chunk --------------------------------------------------------------------------------
@@ -340,13 +365,21 @@ def _checks_without_callbacks():
             _errors.EQX_ON_ERROR = previous
 
 
-@eqx.filter_jit
-def _run_chunk(chunk_fn, devices, lane_inputs, shared):
+def _chunk_on_devices(chunk_fn, devices, lane_inputs, shared):
     """One chunk through `chunk_fn(lane_inputs, shared)`, split across `devices` when there are
     several: every device integrates its share of the lanes as its own ensemble, with its own
     step sizes and no communication."""
     with _checks_without_callbacks():
         return _run_chunk_traced(chunk_fn, devices, lane_inputs, shared)
+
+
+_run_chunk = eqx.filter_jit(_chunk_on_devices)
+_run_small_chunk = eqx.filter_jit(_chunk_on_devices, compiler_options=SMALL_ENSEMBLE_CPU_OPTIONS)
+
+
+def _chunk_runner(size: int, devices):
+    """The compiled runner of ensembles of `size` lanes on `devices`."""
+    return _run_small_chunk if size <= SMALL_ENSEMBLE and _compile_options(devices) else _run_chunk
 
 
 def _run_chunk_traced(chunk_fn, devices, lane_inputs, shared):
@@ -484,7 +517,7 @@ def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devi
             if whole  # no gather: every operation outside the solve is compiled on its own
             else jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)  # noqa: B023
         )
-        out = _run_chunk(chunk_fn, devices[: len(group)], chunk, shared)
+        out = _chunk_runner(size, devices)(chunk_fn, devices[: len(group)], chunk, shared)
         keep = np.concatenate(
             [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
         )

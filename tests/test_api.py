@@ -95,8 +95,15 @@ def test_energy_balance(model):
 def test_peak_fields_and_to_dict_keys():
     d = jc.peaks(jc.ProposedModel(), 35 * KMH, 2.5).to_dict()
     assert list(d) == [
-        "displacement_m", "displacement_time_s", "deceleration_ms2", "deceleration_time_s",
-        "force_N", "force_time_s", "mr_energy_paper_J", "mr_work_J", "energy_balance_residual",
+        "displacement_m",
+        "displacement_time_s",
+        "deceleration_ms2",
+        "deceleration_time_s",
+        "force_N",
+        "force_time_s",
+        "mr_energy_paper_J",
+        "mr_work_J",
+        "energy_balance_residual",
         "status",
     ]
     assert list(d["force_N"]) == ["bumper", "mr", "spring", "piston"]
@@ -141,7 +148,12 @@ def test_gradients_match_finite_differences():
         return jnp.stack([fn(p) for fn in METRICS.values()])
 
     grad_model, grad_speed = eqx.filter_jacrev(lambda ms: metrics(*ms))((model, jnp.asarray(speed)))
-    cases = [("absorber.c3", 75_000.0), ("vehicle.M4", 80.0), ("mr.c1b", 7_482_900.0), ("speed", speed)]
+    cases = [
+        ("absorber.c3", 75_000.0),
+        ("vehicle.M4", 80.0),
+        ("mr.c1b", 7_482_900.0),
+        ("speed", speed),
+    ]
     for name, value in cases:
         h = value * 1e-5
         if name == "speed":
@@ -159,7 +171,11 @@ def test_gradients_match_finite_differences():
             # depends on the parameter (elasticity below 1e-6: the differences are noise there)
             bound = 2e-4 * abs(float(fd[i])) + 1e-6 * scale[i]
             assert abs(float(ad[i]) - float(fd[i])) <= bound, (
-                metric, name, float(ad[i]), float(fd[i]))
+                metric,
+                name,
+                float(ad[i]),
+                float(fd[i]),
+            )
 
 
 def test_gradient_of_a_batch_on_several_devices():
@@ -299,6 +315,7 @@ def test_ensembles_are_independent_and_padding_changes_nothing():
     chunked = jc.peaks(model, speeds, volts, settings=settings)
     pair = jc.peaks(model, speeds[2:4], volts[2:4], settings=settings)
     last = jc.peaks(model, speeds[4], volts[4], settings=settings)
+
     # Equal up to rounding (differently shaped arrays vectorise differently); a different
     # ensemble would differ at the 1e-7 level of the tolerances. The times of flat maxima
     # amplify rounding to about its square root.
@@ -314,3 +331,31 @@ def test_ensembles_are_independent_and_padding_changes_nothing():
         (got_values, got_times), (exp_values, exp_times) = split(got), split(expected)
         _close(got_values, exp_values, rtol=1e-9)
         _close(got_times, exp_times, rtol=1e-6)
+
+
+def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch):
+    """Ensembles of up to `SMALL_ENSEMBLE` lanes are compiled with XLA's quick CPU options;
+    those change the code XLA generates, not the arithmetic: the same ensemble compiled with
+    XLA's defaults agrees to rounding."""
+    from jaxcrash import _solve
+
+    devices = jax.local_devices()[:1]
+    quick_runner = _solve._run_small_chunk if devices[0].platform == "cpu" else _solve._run_chunk
+    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE, devices) is quick_runner
+    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE + 1, devices) is _solve._run_chunk
+    model = jc.ProposedModel()
+    speeds, volts = np.array([30.0, 80.0]) * KMH, np.array([0.5, 2.5])
+    quick = jc.peaks(model, speeds, volts)
+    monkeypatch.setattr(_solve, "_run_small_chunk", _solve._run_chunk)
+    default = jc.peaks(model, speeds, volts)
+    # Rounding: about 1e-12 in the values, amplified in the times of flat maxima and in the
+    # energy residual (itself a difference of rounded energies, about 1e-10 of the energy).
+    times = lambda p: (p.displacement_time_s, p.deceleration_time_s, p.force_time_s)  # noqa: E731
+    values = lambda p: eqx.tree_at(  # noqa: E731
+        lambda q: (*times(q), q.energy_balance_residual), p, (0, 0, {}, 0)
+    )
+    _close(values(quick), values(default), rtol=1e-9)
+    _close(times(quick), times(default), rtol=1e-6)
+    np.testing.assert_allclose(
+        quick.energy_balance_residual, default.energy_balance_residual, rtol=0, atol=1e-12
+    )
