@@ -19,6 +19,7 @@ _runtime.configure_compilation_cache(_jax)
 from ._api import SimulationError as SimulationError
 from ._api import crash_metrics as crash_metrics
 from ._api import peaks as peaks
+from ._api import peaks_and_crash_metrics as peaks_and_crash_metrics
 from ._api import simulate as simulate
 from ._control import FeedbackLaw as FeedbackLaw
 from ._control import SemiActiveModel as SemiActiveModel

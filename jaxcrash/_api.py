@@ -36,6 +36,7 @@ from ._solve import (
     DEFAULT_SETTINGS,
     SolverSettings,
     _model_axes,
+    chunk_history_and_peaks,
     chunk_peaks,
     chunk_trajectory,
     is_lane_leaf,
@@ -92,6 +93,25 @@ def _crash_chunk(lane_inputs, shared):
 
     assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
     return assemble(model, states, voltage, status), stats
+
+
+def _crash_and_peaks_chunk(lane_inputs, shared):
+    (lane_model, speed, voltage), (shared_model, (ts, windows), settings, preenergised) = (
+        lane_inputs,
+        shared,
+    )
+    model = eqx.combine(lane_model, shared_model)
+    states, tracked, y_end, status, stats = chunk_history_and_peaks(
+        model, speed, voltage, ts, settings, preenergised
+    )
+
+    def lane(model, states, tracked, y_end, voltage, status):
+        a = jax.vmap(lambda y: model.accelerations(y, voltage))(states)
+        metrics = crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
+        return peaks_from_tracking(model, tracked, y_end, status), mask_failed(metrics, status)
+
+    assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, -1, -1, 0, 0))
+    return assemble(model, states, tracked, y_end, voltage, status), stats
 
 
 def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
@@ -260,3 +280,40 @@ def crash_metrics(
     )
     _report_failures(status, raise_on_failure)
     return metrics
+
+
+def peaks_and_crash_metrics(
+    model: AbstractCrashModel,
+    speed,
+    voltage=0.0,
+    *,
+    t_end=0.3,
+    n_points: int = CRASH_METRICS_POINTS,
+    preenergised: bool = False,
+    settings: SolverSettings = DEFAULT_SETTINGS,
+    raise_on_failure: bool | None = None,
+) -> tuple[Peaks, CrashMetrics]:
+    """`peaks(...)` and `crash_metrics(...)` of the same crashes from ONE solve (one
+    compilation instead of two: what `jaxcrash simulate` prints). Arguments as for
+    `crash_metrics`.
+
+    The steps land on the `n_points` times of the metrics' grid, so the located peaks come
+    from shorter steps than those of `peaks` and agree with them to the solver's accuracy.
+    The deceleration error control of `settings` applies, as in `peaks`; for reverse-mode
+    gradients use `peaks` and `crash_metrics` (see `jaxcrash._solve.chunk_trajectory`).
+    """
+    _check_n_points(n_points)
+    windows = tuple(
+        window_samples(check_t_end(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
+    )
+    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
+    if settings.chunk_size is None:
+        lanes = shape[0] if shape else 1
+        if lanes > CRASH_METRICS_CHUNK:
+            settings = dataclasses.replace(settings, chunk_size=CRASH_METRICS_CHUNK)
+    ts = jnp.linspace(0.0, t_end, int(n_points))
+    (result, metrics), _ = _run(
+        _crash_and_peaks_chunk, model, speed, voltage, (ts, windows), settings, preenergised, shape
+    )
+    _report_failures(result.status, raise_on_failure)
+    return result, metrics

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._api import crash_metrics, peaks, simulate
+from ._api import peaks_and_crash_metrics, simulate
 from ._crash_metrics import CRASH_METRIC_NAMES, CRASH_METRIC_UNITS, G
 from ._plot import plot_kinematics
 
@@ -87,8 +87,7 @@ def crash_report(
     out.mkdir(parents=True, exist_ok=True)
     speed = speed_kmh * KMH
     options = {"t_end": t_end, "preenergised": preenergised}
-    p = peaks(model, speed, voltage, **options)
-    metrics = crash_metrics(model, speed, voltage, **options)
+    p, metrics = peaks_and_crash_metrics(model, speed, voltage, **options)
     trajectory = simulate(model, speed, voltage, n_points=1501, **options)
     scenario = {
         "model": model.name,

@@ -92,8 +92,9 @@ class SolverSettings(eqx.Module):
       against scipy Radau at rtol 1e-11 (both models, 20-100 km/h, 0 and 2.5 V): 1 gives
       about 1e-5 for twice the steps of 10; 10 gives 6e-5; 30 gives 9e-5
       (`benchmarks/README.md`). Lanes of a larger ensemble share smaller steps and are more
-      accurate. It applies to peak solves; history solves (`simulate`, `crash_metrics`) step
-      onto every output time and run without it (see `chunk_trajectory`).
+      accurate. It applies to peak solves (`peaks`, `peaks_and_crash_metrics`); history solves
+      (`simulate`, `crash_metrics`) step onto every output time and run without it (see
+      `chunk_trajectory`).
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
@@ -337,6 +338,29 @@ def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
     return solution.ys, _status(solution, alive, solution.ys), _stats(solution, lanes)
 
 
+def chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised):
+    """One chunk of N lanes in ONE solve, for a report of the same crashes' histories and
+    peaks: (states (T, state, N) at times `ts`, tracked maxima (Q, N), final states
+    (state, N), status (N,), stats). The steps land on every time of `ts` and the peaks are
+    located inside them as in `chunk_peaks`, with the deceleration error control of
+    `settings` (so not meant for reverse-mode gradients of the histories, see
+    `chunk_trajectory`): one compilation where `chunk_peaks` and `chunk_trajectory` take
+    two."""
+    lanes = speed.shape[0]
+    solver = PeakTracking(
+        settings.resolved_solver(model, lanes), observe=_observe, invariant=_energy
+    )
+    saveat = dfx.SaveAt(ts=ts, solver_state=True)
+    solution = _diffeqsolve(
+        model, speed, voltage, ts[-1], settings, saveat, solver, preenergised, ts
+    )
+    tracked = tracked_result(solution)
+    y_end = solution.ys[-1]
+    alive = _lane_alive(solver, solution.solver_state, lanes)
+    status = _status(solution, alive, solution.ys, tracked.value)
+    return solution.ys, tracked, y_end, status, _stats(solution, lanes)
+
+
 # ---- chunks and devices -----------------------------------------------------------------------
 
 
@@ -377,9 +401,11 @@ _run_chunk = eqx.filter_jit(_chunk_on_devices)
 _run_small_chunk = eqx.filter_jit(_chunk_on_devices, compiler_options=SMALL_ENSEMBLE_CPU_OPTIONS)
 
 
-def _chunk_runner(size: int, devices):
-    """The compiled runner of ensembles of `size` lanes on `devices`."""
-    return _run_small_chunk if size <= SMALL_ENSEMBLE and _compile_options(devices) else _run_chunk
+def _chunk_runner(size: int, devices, traced: bool):
+    """The runner of ensembles of `size` lanes on `devices`. Inside a trace (`traced`) the
+    solve is compiled with the caller's computation, under its options."""
+    small = size <= SMALL_ENSEMBLE and not traced and _compile_options(devices)
+    return _run_small_chunk if small else _run_chunk
 
 
 def _run_chunk_traced(chunk_fn, devices, lane_inputs, shared):
@@ -467,7 +493,7 @@ def run_in_chunks(
         lane_inputs = jax.tree.map(lambda x: x[order] if is_lane_leaf(x) else x, lane_inputs)
     else:
         order = None
-    pieces = _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes, size, devices[:n_used])
+    pieces = _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes, size, devices[:n_used], traced)
     if traced:
         outputs = [
             out if keep is None else jax.tree.map(lambda leaf: leaf[keep], out)  # noqa: B023
@@ -501,10 +527,11 @@ def run_in_chunks(
     return jax.tree.map(jnp.asarray, results)
 
 
-def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devices):
+def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devices, traced):
     """Yield (lane indices, rows to keep, outputs) of every group of ensembles of `size`
     lanes, one ensemble per device: row `keep[i]` of the outputs is lane `indices[i]` (the
-    other rows are padding; `keep` None: every row is kept)."""
+    other rows are padding; `keep` None: every row is kept). `traced`: called inside a trace
+    (see `_chunk_runner`)."""
     starts = list(range(0, lanes, size))
     for first in range(0, len(starts), len(devices)):
         group = starts[first : first + len(devices)]
@@ -517,7 +544,8 @@ def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devi
             if whole  # no gather: every operation outside the solve is compiled on its own
             else jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)  # noqa: B023
         )
-        out = _chunk_runner(size, devices)(chunk_fn, devices[: len(group)], chunk, shared)
+        run = _chunk_runner(size, devices, traced)
+        out = run(chunk_fn, devices[: len(group)], chunk, shared)
         keep = np.concatenate(
             [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
         )

@@ -334,8 +334,7 @@ def _simulate(args) -> int:
     model, speed_kmh, voltage, t_end = _scenario(args)
     speed = speed_kmh * KMH
     options = dict(t_end=t_end, preenergised=args.preenergised)
-    peaks = jaxcrash.peaks(model, speed, voltage, **options)
-    metrics = jaxcrash.crash_metrics(model, speed, voltage, **options)
+    peaks, metrics = jaxcrash.peaks_and_crash_metrics(model, speed, voltage, **options)
     if args.csv or args.plot:
         trajectory = jaxcrash.simulate(model, speed, voltage, n_points=int(n_points), **options)
         if args.csv:

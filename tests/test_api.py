@@ -341,8 +341,9 @@ def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch)
 
     devices = jax.local_devices()[:1]
     quick_runner = _solve._run_small_chunk if devices[0].platform == "cpu" else _solve._run_chunk
-    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE, devices) is quick_runner
-    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE + 1, devices) is _solve._run_chunk
+    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE, devices, False) is quick_runner
+    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE + 1, devices, False) is _solve._run_chunk
+    assert _solve._chunk_runner(1, devices, True) is _solve._run_chunk  # inside a caller's jit
     model = jc.ProposedModel()
     speeds, volts = np.array([30.0, 80.0]) * KMH, np.array([0.5, 2.5])
     quick = jc.peaks(model, speeds, volts)

@@ -113,3 +113,28 @@ def test_simulated_metrics_agree_with_the_peaks():
     assert list(d) == list(jc._crash_metrics.CRASH_METRIC_NAMES)
     for name, value in d.items():
         assert value == pytest.approx(float(getattr(metrics, name)[1]), rel=1e-4, abs=1e-9)
+
+
+@pytest.mark.parametrize("model", [jc.BaseModel(), jc.ProposedModel()], ids=lambda m: m.name)
+def test_peaks_and_metrics_from_one_solve_agree_with_their_own_solves(model):
+    """`jc.peaks_and_crash_metrics` (what `jaxcrash simulate` prints, one compilation) gives the
+    peaks of `jc.peaks` and the metrics of `jc.crash_metrics` to the solver's accuracy (its
+    steps land on the metrics' grid, so they differ from both)."""
+    speeds, volts = np.array([25.0, 80.0]) * KMH, np.array([2.5, 0.4])
+    p, metrics = jc.peaks_and_crash_metrics(model, speeds, volts)
+    p_alone = jc.peaks(model, speeds, volts)
+    metrics_alone = jc.crash_metrics(model, speeds, volts)
+    for field in ("displacement_m", "deceleration_ms2", "mr_energy_paper_J", "mr_work_J"):
+        if getattr(p_alone, field) is not None:
+            np.testing.assert_allclose(getattr(p, field), getattr(p_alone, field), rtol=1e-4)
+    for stage, force in p_alone.force_N.items():
+        np.testing.assert_allclose(p.force_N[stage], force, rtol=1e-4)
+    np.testing.assert_allclose(p.deceleration_time_s, p_alone.deceleration_time_s, atol=5e-4)
+    np.testing.assert_array_equal(p.status, 0)
+    for name in jc._crash_metrics.CRASH_METRIC_NAMES:
+        np.testing.assert_allclose(
+            getattr(metrics, name), getattr(metrics_alone, name), rtol=1e-4, atol=1e-9
+        )
+    lone_p, lone_metrics = jc.peaks_and_crash_metrics(model, speeds[1], volts[1])
+    np.testing.assert_allclose(lone_p.deceleration_ms2, p.deceleration_ms2[1], rtol=1e-4)
+    assert lone_metrics.asi == pytest.approx(float(metrics.asi[1]), rel=1e-4)
