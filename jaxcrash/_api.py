@@ -78,6 +78,12 @@ def _trajectory_chunk(lane_inputs, shared):
     return assemble(model, states, voltage, status), stats
 
 
+def _lane_crash_metrics(model, ts, states, voltage, windows) -> CrashMetrics:
+    """Crash metrics of one lane from its states (T, state) at the grid times `ts`."""
+    a = jax.vmap(lambda y: model.accelerations(y, voltage))(states)
+    return crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
+
+
 def _crash_chunk(lane_inputs, shared):
     (lane_model, speed, voltage), (shared_model, (ts, windows), settings, preenergised) = (
         lane_inputs,
@@ -87,8 +93,7 @@ def _crash_chunk(lane_inputs, shared):
     states, status, stats = chunk_trajectory(model, speed, voltage, ts, settings, preenergised)
 
     def lane(model, states, voltage, status):
-        a = jax.vmap(lambda y: model.accelerations(y, voltage))(states)
-        metrics = crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
+        metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
         return mask_failed(metrics, status), status
 
     assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
@@ -106,8 +111,7 @@ def _crash_and_peaks_chunk(lane_inputs, shared):
     )
 
     def lane(model, states, tracked, y_end, voltage, status):
-        a = jax.vmap(lambda y: model.accelerations(y, voltage))(states)
-        metrics = crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
+        metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
         return peaks_from_tracking(model, tracked, y_end, status), mask_failed(metrics, status)
 
     assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, -1, -1, 0, 0))
@@ -241,6 +245,23 @@ CRASH_METRICS_POINTS = 601  # 0.5 ms over the default 0.3 s
 CRASH_METRICS_CHUNK = 512  # lanes per ensemble: each holds its whole history in memory
 
 
+def _metrics_inputs(model, speed, voltage, t_end, n_points, settings):
+    """Validated inputs of a crash-metrics solve: (model, speed, voltage, (grid times, window
+    sizes in grid intervals), settings, batch shape); ensembles of at most
+    `CRASH_METRICS_CHUNK` lanes unless `settings.chunk_size` says otherwise."""
+    _check_n_points(n_points)
+    windows = tuple(  # from the Python t_end: under jit, prepare's t_end is traced
+        window_samples(check_t_end(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
+    )
+    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
+    if settings.chunk_size is None:
+        lanes = shape[0] if shape else 1
+        if lanes > CRASH_METRICS_CHUNK:
+            settings = dataclasses.replace(settings, chunk_size=CRASH_METRICS_CHUNK)
+    ts = jnp.linspace(0.0, t_end, int(n_points))
+    return model, speed, voltage, (ts, windows), settings, shape
+
+
 def crash_metrics(
     model: AbstractCrashModel,
     speed,
@@ -265,18 +286,11 @@ def crash_metrics(
     `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
     """
-    _check_n_points(n_points)
-    windows = tuple(  # from the Python t_end: under jit, prepare's t_end is traced
-        window_samples(check_t_end(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
+    model, speed, voltage, grid, settings, shape = _metrics_inputs(
+        model, speed, voltage, t_end, n_points, settings
     )
-    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
-    if settings.chunk_size is None:
-        lanes = shape[0] if shape else 1
-        if lanes > CRASH_METRICS_CHUNK:
-            settings = dataclasses.replace(settings, chunk_size=CRASH_METRICS_CHUNK)
-    ts = jnp.linspace(0.0, t_end, int(n_points))
     (metrics, status), _ = _run(
-        _crash_chunk, model, speed, voltage, (ts, windows), settings, preenergised, shape
+        _crash_chunk, model, speed, voltage, grid, settings, preenergised, shape
     )
     _report_failures(status, raise_on_failure)
     return metrics
@@ -302,18 +316,11 @@ def peaks_and_crash_metrics(
     The deceleration error control of `settings` applies, as in `peaks`; for reverse-mode
     gradients use `peaks` and `crash_metrics` (see `jaxcrash._solve.chunk_trajectory`).
     """
-    _check_n_points(n_points)
-    windows = tuple(
-        window_samples(check_t_end(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
+    model, speed, voltage, grid, settings, shape = _metrics_inputs(
+        model, speed, voltage, t_end, n_points, settings
     )
-    model, speed, voltage, t_end, shape = prepare(model, speed, voltage, t_end)
-    if settings.chunk_size is None:
-        lanes = shape[0] if shape else 1
-        if lanes > CRASH_METRICS_CHUNK:
-            settings = dataclasses.replace(settings, chunk_size=CRASH_METRICS_CHUNK)
-    ts = jnp.linspace(0.0, t_end, int(n_points))
     (result, metrics), _ = _run(
-        _crash_and_peaks_chunk, model, speed, voltage, (ts, windows), settings, preenergised, shape
+        _crash_and_peaks_chunk, model, speed, voltage, grid, settings, preenergised, shape
     )
     _report_failures(result.status, raise_on_failure)
     return result, metrics

@@ -299,21 +299,28 @@ def _stats(solution: dfx.Solution, lanes: int) -> dict:
     }
 
 
-def chunk_peaks(model, speed, voltage, t_end, settings, preenergised):
-    """One chunk of N lanes: (tracked maxima (Q, N), final states (state, N), status (N,),
-    stats)."""
+def _tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts):
+    """The tracked ensemble solve of `chunk_peaks` (`ts` None: only the end is saved) and
+    `chunk_history_and_peaks` (the steps land on the times `ts`, which are saved): (saved
+    states, tracked maxima (Q, N), final states (state, N), status (N,), stats)."""
     lanes = speed.shape[0]
     inner = settings.resolved_solver(model, lanes)
     solver = PeakTracking(inner, observe=_observe, invariant=_energy)
-    saveat = dfx.SaveAt(t1=True, solver_state=True)
+    saveat = dfx.SaveAt(t1=ts is None, ts=ts, solver_state=True)
     solution = _diffeqsolve(
-        model, speed, voltage, t_end, settings, saveat, solver, preenergised, None
+        model, speed, voltage, t_end, settings, saveat, solver, preenergised, ts
     )
     tracked: TrackedMaxima = tracked_result(solution)
     y_end = solution.ys[-1]
     alive = _lane_alive(solver, solution.solver_state, lanes)
-    status = _status(solution, alive, y_end, tracked.value)
-    return tracked, y_end, status, _stats(solution, lanes)
+    status = _status(solution, alive, solution.ys, tracked.value)
+    return solution.ys, tracked, y_end, status, _stats(solution, lanes)
+
+
+def chunk_peaks(model, speed, voltage, t_end, settings, preenergised):
+    """One chunk of N lanes: (tracked maxima (Q, N), final states (state, N), status (N,),
+    stats)."""
+    return _tracked_solve(model, speed, voltage, t_end, settings, preenergised, None)[1:]
 
 
 def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
@@ -346,19 +353,7 @@ def chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised):
     `settings` (so not meant for reverse-mode gradients of the histories, see
     `chunk_trajectory`): one compilation where `chunk_peaks` and `chunk_trajectory` take
     two."""
-    lanes = speed.shape[0]
-    solver = PeakTracking(
-        settings.resolved_solver(model, lanes), observe=_observe, invariant=_energy
-    )
-    saveat = dfx.SaveAt(ts=ts, solver_state=True)
-    solution = _diffeqsolve(
-        model, speed, voltage, ts[-1], settings, saveat, solver, preenergised, ts
-    )
-    tracked = tracked_result(solution)
-    y_end = solution.ys[-1]
-    alive = _lane_alive(solver, solution.solver_state, lanes)
-    status = _status(solution, alive, solution.ys, tracked.value)
-    return solution.ys, tracked, y_end, status, _stats(solution, lanes)
+    return _tracked_solve(model, speed, voltage, ts[-1], settings, preenergised, ts)
 
 
 # ---- chunks and devices -----------------------------------------------------------------------
