@@ -176,9 +176,16 @@ def test_crash_report_command(tmp_path, capsys):
         assert (out / name).stat().st_size > 0
     doc = json.loads((out / "report.json").read_text())
     assert set(doc["crash_metrics"]) == set(jc._crash_metrics.CRASH_METRIC_NAMES)
-    direct = jc.peaks(jc.ProposedModel(), 56 * KMH, 2.5)
+    # The report's peaks and metrics come from one solve (`peaks_and_crash_metrics`), whose
+    # steps land on the metrics' grid: exactly that solve's, and `peaks`' to its accuracy.
+    direct, metrics = jc.peaks_and_crash_metrics(jc.ProposedModel(), 56 * KMH, 2.5)
     assert doc["peaks"]["deceleration_ms2"][3] == pytest.approx(
         float(direct.deceleration_ms2[3]), rel=1e-12
+    )
+    assert doc["crash_metrics"]["asi"] == pytest.approx(float(metrics.asi), rel=1e-12)
+    alone = jc.peaks(jc.ProposedModel(), 56 * KMH, 2.5)
+    assert doc["peaks"]["deceleration_ms2"][3] == pytest.approx(
+        float(alone.deceleration_ms2[3]), rel=1e-4
     )
     total = sum(doc["energy_J_at_t_end"].values())
     assert total == pytest.approx(doc["initial_kinetic_energy_J"], rel=1e-4)
