@@ -14,6 +14,7 @@ XLA_FLAGS=--xla_force_host_platform_device_count=N (the flag must be set before 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -29,6 +30,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 KMH = 1 / 3.6
 STAGES = ("bumper", "mr", "spring", "piston")
+# Peaks on the dense output's cubic, with no deceleration control (`SolverSettings`).
+DENSE = {"peak_interpolation": "dense", "deceleration_tolerance": None}
+
+
+def settings_label(settings: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in settings.items())
 
 
 def scenarios(n, seed=0):
@@ -190,7 +197,7 @@ def child(spec: dict):
 
     kind = spec.get("kind", "engine")
     if kind == "gradients":
-        out = gradient_costs(spec["n"], spec.get("jacobian", True))
+        out = gradient_costs(spec["n"], spec.get("jacobian", True), spec.get("settings"))
     else:
         seconds, compile_s, vectors, steps = engine_run(
             spec["n"], settings=spec.get("settings"), warm=spec.get("warm")
@@ -220,10 +227,11 @@ def in_child(spec: dict, devices: int) -> dict:
 # ---- gradients ----------------------------------------------------------------------------------
 
 
-def gradient_costs(n: int, jacobian: bool = True) -> dict:
+def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) -> dict:
     """Reverse-mode gradient of the batch mean of the occupant's peak deceleration with
     respect to every model parameter, and (`jacobian`) the forward-mode Jacobian of all peaks
-    with respect to every parameter, each against the forward pass on the same n scenarios."""
+    with respect to every parameter, each against the forward pass on the same n scenarios
+    (`settings`: `SolverSettings` keywords of both; default settings if None)."""
     import diffrax as dfx
     import equinox as eqx
     import jax
@@ -234,10 +242,12 @@ def gradient_costs(n: int, jacobian: bool = True) -> dict:
     speeds, volts = (jnp.asarray(a) for a in scenarios(n))
     model = jc.ProposedModel()
 
-    def mean_peak(m):
-        return jnp.mean(jc.peaks(m, speeds, volts).deceleration_ms2[:, 3])
+    chosen = jc.SolverSettings(**(settings or {}))
 
-    forward_settings = jc.SolverSettings(adjoint=dfx.ForwardMode())
+    def mean_peak(m):
+        return jnp.mean(jc.peaks(m, speeds, volts, settings=chosen).deceleration_ms2[:, 3])
+
+    forward_settings = dataclasses.replace(chosen, adjoint=dfx.ForwardMode())
     # every differentiable parameter (the MR voltage range is a static setting)
     names = [k for k, v in model.params().items() if eqx.is_array(v)]
     values = jnp.asarray([float(model.params()[k]) for k in names])
@@ -264,6 +274,7 @@ def gradient_costs(n: int, jacobian: bool = True) -> dict:
     jac, jac_c = timed(jax.jit(jax.jacfwd(all_peaks)), values) if jacobian else (None, None)
     return {
         "n": n,
+        "settings": settings or {},
         "parameters": len(names),
         "peaks": 12,
         "forward_s": fwd,
@@ -479,6 +490,7 @@ def main():
         ("deceleration_tolerance=30", {"deceleration_tolerance": 30.0}, (2,)),
         ("deceleration_tolerance=None", {"deceleration_tolerance": None}, (2,)),
         ("deceleration_tolerance=1", {"deceleration_tolerance": 1.0}, (2,)),
+        (settings_label(DENSE), DENSE, (2,)),
     )
     for label, settings, device_counts in configs:
         for d in device_counts:
@@ -511,6 +523,9 @@ def main():
     )
     grads = in_child({"kind": "gradients", "n": grad_lanes}, 2)
     grads_large = in_child({"kind": "gradients", "n": grad_lanes_large, "jacobian": False}, 2)
+    grads_dense = in_child(
+        {"kind": "gradients", "n": grad_lanes, "jacobian": False, "settings": DENSE}, 2
+    )
     startup = cli_startup()
     flops = flops_per_lane_step()
 
@@ -604,10 +619,11 @@ def main():
         "| scenarios | computation | wall time [s] | ratio to forward | compile [s] |",
         "|---:|---|---:|---:|---:|",
     ]
-    for g in (grads, grads_large):
+    for g in (grads, grads_large, grads_dense):
+        named = "" if not g["settings"] else f" ({settings_label(g['settings'])})"
         lines += [
             (
-                f"| {g['n']:,} | forward: batch mean of the occupant's peak deceleration "
+                f"| {g['n']:,} | forward{named}: batch mean of the occupant's peak deceleration "
                 f"| {g['forward_s']:.3f} | 1.0x | {g['compile_s']['forward']:.1f} |"
             ),
             (

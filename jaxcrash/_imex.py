@@ -92,7 +92,7 @@ class ARKInterpolation(AbstractLocalInterpolation):
     t0: jax.Array
     t1: jax.Array
     y0: jax.Array
-    k: jax.Array
+    k: tuple  # (h f(Y_j) for every stage j), each shaped like y0
     coeffs: tuple = eqx.field(static=True)
 
     def evaluate(self, t0, t1=None, left: bool = True):
@@ -101,7 +101,12 @@ class ARKInterpolation(AbstractLocalInterpolation):
             return self.evaluate(t1) - self.evaluate(t0)
         s = (t0 - self.t0) / (self.t1 - self.t0)
         weights = jnp.stack([s * jnp.polyval(jnp.asarray(row), s) for row in self.coeffs])
-        return self.y0 + jnp.tensordot(weights.astype(self.k.dtype), self.k, axes=1)
+        return self.y0 + sum(w.astype(k.dtype) * k for w, k in zip(weights, self.k, strict=True))
+
+    def at_fraction(self, fraction: float):
+        """y(t0 + fraction h) for a fraction known when tracing: its weights are constants."""
+        weights = [fraction * np.polyval(row, fraction) for row in self.coeffs]
+        return self.y0 + sum(float(w) * k for w, k in zip(weights, self.k, strict=True) if w != 0)
 
 
 def _interpolation(coeffs):
@@ -433,5 +438,5 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         y1 = jnp.where(ok, y1, y0)
         f1 = jnp.where(ok, f1, f0)
         y_error = jnp.where(ok, y_error, jnp.where(alive, jnp.inf, 0.0))
-        dense_info = {"y0": y0, "y1": y1, "k": h * jnp.stack(list(stages_f))}
+        dense_info = {"y0": y0, "y1": y1, "k": tuple(h * f for f in stages_f)}
         return y1, y_error, dense_info, (f1, alive, constant), dfx.RESULTS.successful

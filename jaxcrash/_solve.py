@@ -45,7 +45,7 @@ from ._metrics import (
     observables,
     total_energy,
 )
-from ._tracking import PeakTracking, TrackedMaxima, tracked_result
+from ._tracking import INTERPOLATIONS, PeakTracking, TrackedMaxima, tracked_result
 
 SMALL_ENSEMBLE = 64  # lanes up to which an ensemble is compiled for a short compile
 
@@ -91,10 +91,18 @@ class SolverSettings(eqx.Module):
       be off by a few 1e-4 in the base model. Single scenarios at rtol 1e-6, worst peak error
       against scipy Radau at rtol 1e-11 (both models, 20-100 km/h, 0 and 2.5 V): 1 gives
       about 1e-5 for twice the steps of 10; 10 gives 6e-5; 30 gives 9e-5
-      (`benchmarks/README.md`). Lanes of a larger ensemble share smaller steps and are more
-      accurate. It applies to peak solves (`peaks`, `peaks_and_crash_metrics`); history solves
-      (`simulate`, `crash_metrics`) step onto every output time and run without it (see
-      `chunk_trajectory`).
+      (`benchmarks/README.md`); on a finer grid (the base model every 5 km/h, the proposed
+      model every 10 km/h at 0 to 2.5 V in steps of 0.625 V) 10 gives 8.2e-5. Lanes of a
+      larger ensemble share smaller steps and are more accurate. It applies to peak solves
+      (`peaks`, `peaks_and_crash_metrics`); history solves (`simulate`, `crash_metrics`) step
+      onto every output time and run without it (see `chunk_trajectory`).
+    - `peak_interpolation`: the cubic a peak is located on inside a step, in peak solves:
+      `"hermite"` (default: end values and exact end slopes) or `"dense"` (end values and two
+      inner values on the solver's dense output; see `jaxcrash._tracking`). The dense cubic
+      needs no deceleration control: with `deceleration_tolerance=None` it is as accurate as
+      the default on the finer grid above (worst 8.0e-5 against 8.2e-5) with about 25 % fewer
+      steps, and a 20,000-scenario batch runs about 1.3x faster (`benchmarks/RESULTS.md`).
+      Its steps cost more, and so do its gradients (`benchmarks/README.md`).
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
@@ -108,6 +116,7 @@ class SolverSettings(eqx.Module):
     max_steps: int = eqx.field(static=True, default=20_000)
     chunk_size: int | None = eqx.field(static=True, default=None)
     deceleration_tolerance: float | None = eqx.field(static=True, default=10.0)
+    peak_interpolation: str = eqx.field(static=True, default="hermite")
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
 
     def __check_init__(self):
@@ -115,6 +124,11 @@ class SolverSettings(eqx.Module):
             isinstance(self.chunk_size, int) and self.chunk_size >= 1
         ):
             raise ValueError(f"chunk_size {self.chunk_size!r} is invalid: must be an integer >= 1")
+        if self.peak_interpolation not in INTERPOLATIONS:
+            raise ValueError(
+                f"peak_interpolation {self.peak_interpolation!r} is invalid: allowed are "
+                f"{', '.join(map(repr, INTERPOLATIONS))}"
+            )
         for name in ("rtol", "atol", "dt0", "deceleration_tolerance"):
             value = getattr(self, name)
             if value is None and name == "deceleration_tolerance":
@@ -305,7 +319,9 @@ def _tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts):
     states, tracked maxima (Q, N), final states (state, N), status (N,), stats)."""
     lanes = speed.shape[0]
     inner = settings.resolved_solver(model, lanes)
-    solver = PeakTracking(inner, observe=_observe, invariant=_energy)
+    solver = PeakTracking(
+        inner, observe=_observe, invariant=_energy, interpolation=settings.peak_interpolation
+    )
     saveat = dfx.SaveAt(t1=ts is None, ts=ts, solver_state=True)
     solution = _diffeqsolve(
         model, speed, voltage, t_end, settings, saveat, solver, preenergised, ts

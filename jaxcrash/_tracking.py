@@ -1,12 +1,20 @@
 """Running maxima of observables, located inside every accepted solver step.
 
-`PeakTracking` wraps any diffrax solver. After each accepted step [t0, t1] it fits the cubic
-Hermite polynomial through the observables and their exact time derivatives at both ends (the
-derivatives come from a Jacobian-vector product along the vector field) and keeps the largest
-value found so far and when it occurred. Because diffrax keeps a solver's state only across
-accepted steps, the maxima describe the accepted trajectory; memory is O(1) per lane, whatever
-the number of steps, so thousands of lanes can be tracked at once. The largest drift of an
-invariant (for the crash models: total energy) is tracked alongside.
+`PeakTracking` wraps any diffrax solver. After each accepted step [t0, t1] it fits a cubic
+through the observables over the step and keeps the largest value found so far and when it
+occurred. The cubic is, by `interpolation`:
+
+- `"hermite"` (default): the Hermite cubic through the observables and their exact time
+  derivatives at both ends (a Jacobian-vector product along the vector field);
+- `"dense"`: the cubic through the observables at t0, t0 + h/3, t0 + 2h/3 and t1, the inner
+  two evaluated on the solver's dense output. No derivatives: in a stiff problem the exact
+  end slopes carry the state's small off-manifold error multiplied by the stiff eigenvalues,
+  which the dense output's values do not.
+
+Because diffrax keeps a solver's state only across accepted steps, the maxima describe the
+accepted trajectory; memory is O(1) per lane, whatever the number of steps, so thousands of
+lanes can be tracked at once. The largest drift of an invariant (for the crash models: total
+energy) is tracked alongside.
 
 Read the result from `diffeqsolve(..., saveat=SaveAt(t1=True, solver_state=True))` with
 `tracked_result(solution)`.
@@ -25,7 +33,8 @@ import jax.numpy as jnp
 class TrackedMaxima(eqx.Module):
     """State of the running maxima.
 
-    - `previous`, `previous_rate`: observables q and dq/dt at the end of the last accepted step.
+    - `previous`, `previous_rate`: observables q and dq/dt at the end of the last accepted step
+      (with `interpolation="dense"`, dq/dt of the last step's cubic; not used again).
     - `value`, `time`: largest q over [t0, t] and when it occurred [s].
     - `invariant_start`: the invariant at t0; `invariant_drift`: largest |I(t) - I(t0)|.
     """
@@ -69,6 +78,14 @@ def hermite_location(h, p0, d0, p1, d1):
     return jnp.where(inside & (candidate > jnp.maximum(p0, p1)), s, s_best)
 
 
+def end_slopes_of_four_point_cubic(h, p0, p_third, p_two_thirds, p1):
+    """Slopes at both ends of the cubic through p0, p_third, p_two_thirds, p1 at t0, t0 + h/3,
+    t0 + 2h/3, t0 + h (the Hermite cubic with these slopes is that cubic)."""
+    d0 = (-11.0 * p0 + 18.0 * p_third - 9.0 * p_two_thirds + 2.0 * p1) / (2.0 * h)
+    d1 = (-2.0 * p0 + 9.0 * p_third - 18.0 * p_two_thirds + 11.0 * p1) / (2.0 * h)
+    return d0, d1
+
+
 def hermite_maximum(t0, t1, p0, d0, p1, d1, locate=hermite_location):
     """Maximum over [t0, t1] of the cubic Hermite interpolant of values p and slopes d.
 
@@ -91,6 +108,7 @@ def hermite_maximum(t0, t1, p0, d0, p1, d1, locate=hermite_location):
     return value, t0 + h * (s - jnp.where(interior, shift, 0.0))
 
 
+INTERPOLATIONS = ("hermite", "dense")
 ROW_BY_ROW_SIZE = 16_384  # observables x lanes from which maxima are located row by row
 
 
@@ -103,11 +121,21 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     - `solver`: the diffrax solver that makes the steps.
     - `observe`: function `(t, y, args) -> array (Q,)`, smooth in `y`.
     - `invariant`: function `(t, y, args) -> scalar`, expected constant along the solution.
+    - `interpolation`: `"hermite"` (default) or `"dense"`, the cubic fitted in each step (see
+      the module doc).
     """
 
     solver: dfx.AbstractSolver
     observe: Callable = eqx.field(static=True)
     invariant: Callable = eqx.field(static=True)
+    interpolation: str = eqx.field(static=True, default="hermite")
+
+    def __check_init__(self):
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(
+                f"interpolation {self.interpolation!r} is invalid: allowed are "
+                f"{', '.join(map(repr, INTERPOLATIONS))}"
+            )
 
     @property
     def term_structure(self):
@@ -141,6 +169,14 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
             rate_of_y = self.solver.func(terms, t, y, args)
         return jax.jvp(lambda yy: self.observe(t, yy, args), (y,), (rate_of_y,))
 
+    def _dense_state(self, t0, t1, dense_info, fraction: float):
+        """The state at t0 + fraction (t1 - t0) on the wrapped solver's dense output."""
+        interpolation = self.solver.interpolation_cls(t0=t0, t1=t1, **dense_info)
+        at_fraction = getattr(interpolation, "at_fraction", None)  # fixed weights, if offered
+        if at_fraction is not None:
+            return at_fraction(fraction)
+        return interpolation.evaluate(t0 + fraction * (t1 - t0))
+
     def init(self, terms, t0, t1, y0, args):
         inner = self.solver.init(terms, t0, t1, y0, args)
         q0, dq0 = self._observe_with_rate(terms, t0, y0, args)
@@ -160,11 +196,20 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         y1, y_error, dense_info, inner, result = self.solver.step(
             terms, t0, t1, y0, args, inner, made_jump
         )
-        rate = getattr(self.solver, "end_rate", None)
-        q1, dq1 = self._observe_with_rate(terms, t1, y1, args, rate and rate(inner))
+        if self.interpolation == "dense":
+            q1 = self.observe(t1, y1, args)
+            inner_q = [
+                self.observe(t0 + s * (t1 - t0), self._dense_state(t0, t1, dense_info, s), args)
+                for s in (1.0 / 3.0, 2.0 / 3.0)
+            ]
+            d0, dq1 = end_slopes_of_four_point_cubic(t1 - t0, tracked.previous, *inner_q, q1)
+        else:
+            rate = getattr(self.solver, "end_rate", None)
+            q1, dq1 = self._observe_with_rate(terms, t1, y1, args, rate and rate(inner))
+            d0 = tracked.previous_rate
         # Materialise the observables once: otherwise XLA may fuse their evaluation into each
         # of the many uses in the Hermite maximum and recompute it there.
-        q1, dq1 = jax.lax.optimization_barrier((q1, dq1))
+        q1, dq1, d0 = jax.lax.optimization_barrier((q1, dq1, d0))
 
         # Large ensembles are located row by row: each row's intermediates then stay in cache
         # (over all rows at once, the location is memory-bound on the materialised (Q, N)
@@ -175,9 +220,7 @@ class PeakTracking(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
                 return hermite_location(h, p0, d0, p1, d1)
             return jax.lax.map(lambda rows: hermite_location(h, *rows), (p0, d0, p1, d1))
 
-        value, time = hermite_maximum(
-            t0, t1, tracked.previous, tracked.previous_rate, q1, dq1, locate=locate
-        )
+        value, time = hermite_maximum(t0, t1, tracked.previous, d0, q1, dq1, locate=locate)
         better = value > tracked.value
         drift = jnp.abs(self.invariant(t1, y1, args) - tracked.invariant_start)
         tracked = TrackedMaxima(

@@ -135,13 +135,15 @@ METRICS = {
 }
 
 
-def test_gradients_match_finite_differences():
+@pytest.mark.parametrize("interpolation", ["hermite", "dense"])
+def test_gradients_match_finite_differences(interpolation):
     """Reverse-mode gradients of hard peaks (the derivative at the located maximum) against
-    central finite differences of the simulator, for parameters of every group and the speed."""
+    central finite differences of the simulator, for parameters of every group and the speed,
+    with either peak cubic."""
     model, speed = jc.ProposedModel(), 56 * KMH
 
     # Tight tolerances: the finite differences need the simulator smooth to ~1e-9.
-    settings = jc.SolverSettings(rtol=1e-9, atol=1e-11)
+    settings = jc.SolverSettings(rtol=1e-9, atol=1e-11, peak_interpolation=interpolation)
 
     def metrics(m, s):
         p = jc.peaks(m, s, 2.5, settings=settings)
@@ -247,6 +249,23 @@ def test_bad_inputs_raise_value_error(kwargs, match):
     for fn in (jc.peaks, jc.simulate):
         with pytest.raises(ValueError, match=match):
             fn(jc.ProposedModel(), args["speed"], args["voltage"], t_end=args["t_end"])
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(chunk_size=0), "chunk_size 0 is invalid: must be an integer >= 1"),
+        (dict(rtol=-1e-6), r"rtol -1e-06 is invalid: must be finite and > 0"),
+        (dict(deceleration_tolerance=0.0), "deceleration_tolerance 0.0 is invalid"),
+        (
+            dict(peak_interpolation="quintic"),
+            "peak_interpolation 'quintic' is invalid: allowed are 'hermite', 'dense'",
+        ),
+    ],
+)
+def test_bad_solver_settings_raise_value_error(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jc.SolverSettings(**kwargs)
 
 
 def test_bad_model_and_n_points():

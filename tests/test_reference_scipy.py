@@ -193,3 +193,28 @@ def test_preenergised_differs_from_cold_start():
     assert abs(got["force_N"]["mr"] - hot["force_N"]["mr"]) < abs(
         got["force_N"]["mr"] - cold["force_N"]["mr"]
     )
+
+
+# The hardest single scenarios of the dense peak cubic on a fine grid (base model every 5 km/h,
+# proposed model every 10 km/h at 0-2.5 V), and two ordinary ones.
+DENSE_CASES = [
+    ("base", 20, 0.0),
+    ("base", 40, 0.0),
+    ("base", 100, 0.0),
+    ("proposed", 20, 2.5),
+    ("proposed", 40, 2.5),
+    ("proposed", 56, 0.0),
+]
+
+
+@pytest.mark.parametrize("model_name,speed_kmh,voltage", DENSE_CASES)
+def test_dense_peak_interpolation_matches_reference(model_name, speed_kmh, voltage):
+    """Peaks on the dense output's cubic, without the deceleration control, of a scenario
+    alone (its own, largest steps), against the reference: every peak within 1e-4."""
+    settings = jc.SolverSettings(peak_interpolation="dense", deceleration_tolerance=None)
+    model = jc.BaseModel() if model_name == "base" else jc.ProposedModel()
+    got = jc.peaks(model, R.kmh(speed_kmh), voltage, settings=settings).to_dict()
+    ref = R.solve_reference(model_name, R.kmh(speed_kmh), voltage, t_end=0.3)
+    case = f"dense cubic: {model_name}, {speed_kmh} km/h, {voltage} V"
+    failures = compare_peaks(got, ref, case, model_name)
+    assert not failures, f"{case}:\n  " + "\n  ".join(failures)

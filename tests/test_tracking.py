@@ -5,7 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcrash._tracking import PeakTracking, hermite_maximum, tracked_result
+from jaxcrash._tracking import (
+    PeakTracking,
+    end_slopes_of_four_point_cubic,
+    hermite_maximum,
+    tracked_result,
+)
 
 
 def test_hermite_maximum_is_exact_for_cubics():
@@ -44,3 +49,38 @@ def test_tracked_peaks_of_an_oscillator_match_the_exact_solution():
     assert float(tracked.invariant_drift) < 1e-8
     # the steps are far coarser than the peak-time accuracy: the maxima are located inside steps
     assert int(sol.stats["num_accepted_steps"]) < 200
+
+
+def test_four_point_cubic_slopes_reproduce_a_cubic():
+    p = lambda t: 2.0 - 3.0 * t + 0.5 * t**2 + 4.0 * t**3
+    dp = lambda t: -3.0 + t + 12.0 * t**2
+    t0, h = 0.2, 0.3
+    d0, d1 = end_slopes_of_four_point_cubic(
+        h, p(t0), p(t0 + h / 3), p(t0 + 2 * h / 3), p(t0 + h)
+    )
+    assert float(d0) == pytest.approx(dp(t0), rel=1e-12)
+    assert float(d1) == pytest.approx(dp(t0 + h), rel=1e-12)
+
+
+def test_dense_interpolation_locates_the_oscillators_peaks():
+    # As above, with the cubic through four values on the solver's dense output (Tsit5's own
+    # interpolation: the generic path, no fixed-fraction weights), and no derivatives.
+    w = 7.0
+    vf = lambda t, y, args: jnp.stack([y[1], -w**2 * y[0]])
+    observe = lambda t, y, args: jnp.stack([y[0], -(w**2) * y[0]])
+    energy = lambda t, y, args: 0.5 * y[1] ** 2 + 0.5 * w**2 * y[0] ** 2
+    solver = PeakTracking(dfx.Tsit5(), observe=observe, invariant=energy, interpolation="dense")
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(vf), solver, 0.0, 1.0, 0.05, jnp.array([0.0, 1.0]),
+        saveat=dfx.SaveAt(t1=True, solver_state=True),
+        stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12),
+    )
+    tracked = tracked_result(sol)
+    np.testing.assert_allclose(tracked.value, [1 / w, w], rtol=1e-8)
+    np.testing.assert_allclose(tracked.time, [np.pi / (2 * w), 3 * np.pi / (2 * w)], atol=1e-6)
+    assert int(sol.stats["num_accepted_steps"]) < 200
+
+
+def test_unknown_interpolation_is_rejected():
+    with pytest.raises(ValueError, match="interpolation 'quintic' is invalid"):
+        PeakTracking(dfx.Tsit5(), observe=None, invariant=None, interpolation="quintic")
