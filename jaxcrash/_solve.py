@@ -99,10 +99,12 @@ class SolverSettings(eqx.Module):
     - `peak_interpolation`: the cubic a peak is located on inside a step, in peak solves:
       `"hermite"` (default: end values and exact end slopes) or `"dense"` (end values and two
       inner values on the solver's dense output; see `jaxcrash._tracking`). The dense cubic
-      needs no deceleration control: with `deceleration_tolerance=None` it is as accurate as
-      the default on the finer grid above (worst 8.0e-5 against 8.2e-5) with about 25 % fewer
-      steps, and a 20,000-scenario batch runs about 1.3x faster (`benchmarks/RESULTS.md`).
-      Its steps cost more, and so do its gradients (`benchmarks/README.md`).
+      needs no deceleration control: with `deceleration_tolerance=None` its worst error on
+      the finer grid above is the default's (8.0e-5 against 8.2e-5) with about 25 % fewer
+      steps; its batch error is about twice the default's (4.4e-5 against 2.3e-5), and a
+      20,000-scenario batch runs 1.25-1.4x faster (`benchmarks/RESULTS.md`). Each step costs
+      more (two more model evaluations); its gradients cost about what the default's do
+      (`benchmarks/README.md`).
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
