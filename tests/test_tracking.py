@@ -30,14 +30,18 @@ def test_hermite_maximum_takes_the_larger_end_when_monotone():
     np.testing.assert_allclose(time, [3.0, 2.0])
 
 
-def test_tracked_peaks_of_an_oscillator_match_the_exact_solution():
+@pytest.mark.parametrize("interpolation", ["hermite", "dense"])
+def test_tracked_peaks_of_an_oscillator_match_the_exact_solution(interpolation):
     # x'' = -w^2 x with x(0) = 0, v(0) = 1: x = sin(w t)/w peaks at t = pi/(2w);
-    # the acceleration -w sin(w t) has its maximum w at t = 3 pi/(2w).
+    # the acceleration -w sin(w t) has its maximum w at t = 3 pi/(2w). "dense": the cubic
+    # through four values on Tsit5's own dense output (the generic path, no fixed weights).
     w = 7.0
     vf = lambda t, y, args: jnp.stack([y[1], -w**2 * y[0]])
     observe = lambda t, y, args: jnp.stack([y[0], -(w**2) * y[0]])
     energy = lambda t, y, args: 0.5 * y[1] ** 2 + 0.5 * w**2 * y[0] ** 2
-    solver = PeakTracking(dfx.Tsit5(), observe=observe, invariant=energy)
+    solver = PeakTracking(
+        dfx.Tsit5(), observe=observe, invariant=energy, interpolation=interpolation
+    )
     sol = dfx.diffeqsolve(
         dfx.ODETerm(vf), solver, 0.0, 1.0, 0.05, jnp.array([0.0, 1.0]),
         saveat=dfx.SaveAt(t1=True, solver_state=True),
@@ -60,25 +64,6 @@ def test_four_point_cubic_slopes_reproduce_a_cubic():
     )
     assert float(d0) == pytest.approx(dp(t0), rel=1e-12)
     assert float(d1) == pytest.approx(dp(t0 + h), rel=1e-12)
-
-
-def test_dense_interpolation_locates_the_oscillators_peaks():
-    # As above, with the cubic through four values on the solver's dense output (Tsit5's own
-    # interpolation: the generic path, no fixed-fraction weights), and no derivatives.
-    w = 7.0
-    vf = lambda t, y, args: jnp.stack([y[1], -w**2 * y[0]])
-    observe = lambda t, y, args: jnp.stack([y[0], -(w**2) * y[0]])
-    energy = lambda t, y, args: 0.5 * y[1] ** 2 + 0.5 * w**2 * y[0] ** 2
-    solver = PeakTracking(dfx.Tsit5(), observe=observe, invariant=energy, interpolation="dense")
-    sol = dfx.diffeqsolve(
-        dfx.ODETerm(vf), solver, 0.0, 1.0, 0.05, jnp.array([0.0, 1.0]),
-        saveat=dfx.SaveAt(t1=True, solver_state=True),
-        stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12),
-    )
-    tracked = tracked_result(sol)
-    np.testing.assert_allclose(tracked.value, [1 / w, w], rtol=1e-8)
-    np.testing.assert_allclose(tracked.time, [np.pi / (2 * w), 3 * np.pi / (2 * w)], atol=1e-6)
-    assert int(sol.stats["num_accepted_steps"]) < 200
 
 
 def test_unknown_interpolation_is_rejected():
