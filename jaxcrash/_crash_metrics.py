@@ -146,6 +146,7 @@ def occupant_load_criterion(t, velocity, displacement) -> jax.Array:
     return (v0[..., 0] - v2) / (t2 - t1[..., 0])
 
 
+@jax.jit  # traced once per signature (every metric calls it twice)
 def _hermite_interval_candidates(t0, t1, f0, f1, d0, d1):
     """The values of the cubic Hermite interpolant of f on [t0, t1] (values f0, f1 and
     derivatives d0, d1 at the ends) at the ends and at its critical points inside: its

@@ -193,6 +193,19 @@ def lane_jacobian(fn, y, pattern: SparsityPattern, colours=None) -> dict:
     }
 
 
+@jax.jit  # traced once per signature: a step takes this product at every stage
+def sparse_product(entries: dict, y_top):
+    """J y for every lane, J (n x n) given by its non-zero `entries` {(i, j): (N,)} and `y_top`
+    the (n, N) rows it acts on."""
+    y_rows = jnp.unstack(y_top)
+    n = len(y_rows)
+    rows = []
+    for i in range(n):
+        terms_i = [entries[(i, j)] * y_rows[j] for j in range(n) if (i, j) in entries]
+        rows.append(sum(terms_i) if terms_i else jnp.zeros_like(y_rows[0]))
+    return jnp.stack(rows)
+
+
 def lu_factor(entries: dict, scale, pattern: SparsityPattern) -> dict:
     """Sparse LU factors (Doolittle, no pivoting, fill-in of `pattern.factor`) of
     I - scale * J for every lane, J given by its `entries`. Returns {(i, j): (N,)}.
@@ -332,12 +345,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
 
     def _implicit_part(self, jac, y_top):
         """J y on the implicit rows, from the sparse entries."""
-        y_rows = jnp.unstack(y_top)
-        rows = []
-        for i in range(self.pattern.n):
-            terms_i = [jac[(i, j)] * y_rows[j] for j in range(self.pattern.n) if (i, j) in jac]
-            rows.append(sum(terms_i) if terms_i else jnp.zeros_like(y_rows[0]))
-        return jnp.stack(rows)
+        return sparse_product(jac, y_top)
 
     def _stage(self, terms, t, h, y0, args, lu, rhs_top, rhs_bottom):
         tab = _tableau(self.method)

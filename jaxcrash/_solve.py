@@ -204,21 +204,41 @@ def over_lanes(fn):
     return mapped
 
 
+# The model's per-lane functions, each traced once per signature. A step evaluates them many
+# times (stages, Jacobian-vector products, observables at several points) and diffrax traces the
+# step twice; inline, every evaluation re-traces some hundred jnp operations. As nested `jit`s
+# each later call reuses the first trace, and XLA inlines the calls, so the compiled program
+# computes the same: this only shortens tracing (the bulk of a one-scenario call's start-up).
+@eqx.filter_jit
+def _lane_vector_field(model, t, y, voltage):
+    return model.vector_field(t, y, voltage)
+
+
+@eqx.filter_jit
+def _lane_observables(model, y, voltage):
+    return jnp.unstack(observables(model, y, voltage))
+
+
+@eqx.filter_jit
+def _lane_energy(model, y):
+    return total_energy(model, y)
+
+
 def _vector_field(t, y, args):
     model, voltage = args
-    return over_lanes(lambda m, yy, v: m.vector_field(t, yy, v))(model, y, voltage)
+    return over_lanes(lambda m, yy, v: _lane_vector_field(m, t, yy, v))(model, y, voltage)
 
 
 def _observe(t, y, args):
     model, voltage = args
     # Rows stacked outside the lane map: (Q, N) in row-major order without a transpose.
-    rows = over_lanes(lambda m, yy, v: jnp.unstack(observables(m, yy, v)))(model, y, voltage)
+    rows = over_lanes(lambda m, yy, v: _lane_observables(m, yy, v))(model, y, voltage)
     return jnp.stack(rows)
 
 
 def _energy(t, y, args):
     model, voltage = args
-    return over_lanes(lambda m, yy, v: total_energy(m, yy))(model, y, voltage)
+    return over_lanes(lambda m, yy, v: _lane_energy(m, yy))(model, y, voltage)
 
 
 @functools.cache
