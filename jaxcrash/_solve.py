@@ -103,8 +103,10 @@ class SolverSettings(eqx.Module):
       the finer grid above is the default's (8.0e-5 against 8.2e-5) with about 25 % fewer
       steps; its batch error is about twice the default's (4.4e-5 against 2.3e-5), and a
       20,000-scenario batch runs 1.25-1.4x faster (`benchmarks/RESULTS.md`). Each step costs
-      more (two more model evaluations); its gradients cost about what the default's do
-      (`benchmarks/README.md`).
+      more (two more model evaluations). For forward runs only: without the deceleration
+      control its reverse-mode derivatives of deceleration peaks are far less accurate (M4's
+      with respect to M4's mass at 56 km/h, 2.5 V: 3.8e-2 relative error against 5.5e-4 for
+      the default; `benchmarks/README.md`).
     - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
     """
 
