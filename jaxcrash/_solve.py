@@ -270,7 +270,8 @@ def jacobian_pattern(model_class, control_class=type(None)) -> SparsityPattern:
 
     def jacobians(arrays, states):
         m = eqx.combine(arrays, static)
-        return jax.vmap(jax.jacfwd(lambda yy: m.vector_field(0.0, yy, voltage)))(states)
+        t, v = jnp.zeros(()), jnp.asarray(voltage, float)  # the solve's signature: one trace
+        return jax.vmap(jax.jacfwd(lambda yy: _lane_vector_field(m, t, yy, v)))(states)
 
     # Compiled explicitly and called on concrete arrays: it runs now, even while a solve is
     # being traced, as one executable (traced under `ensure_compile_time_eval`, each of its
