@@ -193,7 +193,7 @@ def lane_jacobian(fn, y, pattern: SparsityPattern, colours=None) -> dict:
     }
 
 
-@jax.jit  # traced once per signature: a step takes this product at every stage
+@jax.jit  # traced once per signature: a step takes this product more than once
 def sparse_product(entries: dict, y_top):
     """J y for every lane, J (n x n) given by its non-zero `entries` {(i, j): (N,)} and `y_top`
     the (n, N) rows it acts on."""

@@ -210,7 +210,7 @@ def over_lanes(fn):
 # times (stages, Jacobian-vector products, observables at several points) and diffrax traces the
 # step twice; inline, every evaluation re-traces some hundred jnp operations. As nested `jit`s
 # each later call reuses the first trace, and XLA inlines the calls, so the compiled program
-# computes the same: this only shortens tracing (the bulk of a one-scenario call's start-up).
+# computes the same: this only shortens tracing, a large part of a one-scenario call's start-up.
 @eqx.filter_jit
 def _lane_vector_field(model, t, y, voltage):
     return model.vector_field(t, y, voltage)
