@@ -6,11 +6,13 @@
   has already started its backends (then nothing changes). `JAXCRASH_HOST_DEVICES=N` asks for
   N instead; `JAXCRASH_HOST_DEVICES=1` keeps XLA's single device. Other platforms (GPU) are not
   affected.
-- **Persistent compilation cache.** Compiled solves are stored in the user's cache directory
-  (`$XDG_CACHE_HOME/jaxcrash/xla` or `~/.cache/jaxcrash/xla` on Linux,
-  `~/Library/Caches/jaxcrash/xla` on macOS, `%LOCALAPPDATA%\\jaxcrash\\xla` on Windows), so a
-  second process skips XLA's compilation. `JAXCRASH_CACHE=0` turns it off,
-  `JAXCRASH_CACHE=/some/dir` puts it elsewhere; a cache directory the user configured in JAX
+- **Caches.** Compiled solves are stored in the user's cache directory
+  (`$XDG_CACHE_HOME/jaxcrash` or `~/.cache/jaxcrash` on Linux, `~/Library/Caches/jaxcrash` on
+  macOS, `%LOCALAPPDATA%\\jaxcrash` on Windows): JAX's persistent compilation cache in `xla/`,
+  so a second process skips XLA's compilation, and the engine's exported programs in
+  `programs/` (`jaxcrash._program_store`), so it skips tracing as well. `JAXCRASH_CACHE=0`
+  turns both off, `JAXCRASH_CACHE=/some/dir` puts them in `/some/dir/xla` and
+  `/some/dir/programs`; a compilation cache directory the user configured in JAX
   (`jax_compilation_cache_dir`) is left alone.
 - **float64.** JAX's 64-bit mode is turned on (the peaks are only trustworthy in float64);
   `JAXCRASH_X64=0` leaves JAX's setting alone.
@@ -70,17 +72,27 @@ def user_cache_dir() -> Path:
     return base / "jaxcrash"
 
 
+def cache_root() -> Path | None:
+    """The folder of jaxcrash's caches (see the module doc), or None where `JAXCRASH_CACHE`
+    turns them off."""
+    setting = os.environ.get("JAXCRASH_CACHE", "").strip()
+    if setting.lower() in _OFF:
+        return None
+    if setting and setting.lower() not in {"1", "on"}:
+        return Path(setting)
+    return user_cache_dir()
+
+
 def configure_compilation_cache(jax) -> Path | None:
     """Turn on JAX's persistent compilation cache (see the module doc); returns its folder,
     or None where it is off."""
-    setting = os.environ.get("JAXCRASH_CACHE", "").strip()
-    if setting.lower() in _OFF:
+    root = cache_root()
+    if root is None:
         return None
     configured = jax.config.jax_compilation_cache_dir
     if configured:
         return Path(configured)
-    path = Path(setting) if setting and setting.lower() not in {"1", "on"} else None
-    path = path or user_cache_dir() / "xla"
+    path = root / "xla"
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:

@@ -45,6 +45,7 @@ from ._metrics import (
     observables,
     total_energy,
 )
+from ._program_store import stored_call
 from ._tracking import INTERPOLATIONS, PeakTracking, TrackedMaxima, tracked_result
 
 SMALL_ENSEMBLE = 64  # lanes up to which an ensemble is compiled for a short compile
@@ -437,11 +438,27 @@ _run_chunk = eqx.filter_jit(_chunk_on_devices)
 _run_small_chunk = eqx.filter_jit(_chunk_on_devices, compiler_options=SMALL_ENSEMBLE_CPU_OPTIONS)
 
 
+def _ensemble_compile_options(size: int, devices, traced: bool) -> dict | None:
+    """XLA options of an ensemble of `size` lanes on `devices`: the quick ones of small
+    untraced ensembles on the CPU, else None (XLA's defaults; inside a trace the solve is
+    compiled with the caller's computation, under its options)."""
+    return _compile_options(devices) if size <= SMALL_ENSEMBLE and not traced else None
+
+
 def _chunk_runner(size: int, devices, traced: bool):
-    """The runner of ensembles of `size` lanes on `devices`. Inside a trace (`traced`) the
-    solve is compiled with the caller's computation, under its options."""
-    small = size <= SMALL_ENSEMBLE and not traced and _compile_options(devices)
-    return _run_small_chunk if small else _run_chunk
+    """The runner of ensembles of `size` lanes on `devices`. Outside a trace, a call on one
+    device goes through the program store (`jaxcrash._program_store`), so that a later
+    process does not trace it again."""
+    options = _ensemble_compile_options(size, devices, traced)
+    jitted = _run_small_chunk if options else _run_chunk
+    if traced or len(devices) != 1:
+        return jitted
+    return functools.partial(_run_stored, jitted, options)
+
+
+def _run_stored(jitted, options, chunk_fn, devices, lane_inputs, shared):
+    args = (chunk_fn, devices, lane_inputs, shared)
+    return stored_call(_chunk_on_devices, devices[0], args, options, fallback=jitted)
 
 
 def _run_chunk_traced(chunk_fn, devices, lane_inputs, shared):

@@ -359,23 +359,27 @@ def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch)
     from jaxcrash import _solve
 
     devices = jax.local_devices()[:1]
-    quick_runner = _solve._run_small_chunk if devices[0].platform == "cpu" else _solve._run_chunk
-    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE, devices, False) is quick_runner
-    assert _solve._chunk_runner(_solve.SMALL_ENSEMBLE + 1, devices, False) is _solve._run_chunk
-    assert _solve._chunk_runner(1, devices, True) is _solve._run_chunk  # inside a caller's jit
+    quick = _solve.SMALL_ENSEMBLE_CPU_OPTIONS if devices[0].platform == "cpu" else None
+    options = _solve._ensemble_compile_options
+    assert options(_solve.SMALL_ENSEMBLE, devices, False) == quick
+    assert options(_solve.SMALL_ENSEMBLE + 1, devices, False) is None
+    assert options(1, devices, True) is None  # inside a caller's jit
     model = jc.ProposedModel()
     speeds, volts = np.array([30.0, 80.0]) * KMH, np.array([0.5, 2.5])
     quick = jc.peaks(model, speeds, volts)
-    monkeypatch.setattr(_solve, "_run_small_chunk", _solve._run_chunk)
+    monkeypatch.setattr(_solve, "_compile_options", lambda devices: None)
     default = jc.peaks(model, speeds, volts)
-    # Rounding: about 1e-12 in the values, amplified in the times of flat maxima and in the
-    # energy residual (itself a difference of rounded energies, about 1e-10 of the energy).
+    # Rounding: about 1e-12 in the values, amplified in the times of flat maxima, in the
+    # energy residual and in the net MR work (both differences of rounded energies: the net
+    # work of 12.5 J nets about 13,000 J of work in and out, so 1e-12 of those is 1e-9 of it).
     times = lambda p: (p.displacement_time_s, p.deceleration_time_s, p.force_time_s)  # noqa: E731
     values = lambda p: eqx.tree_at(  # noqa: E731
-        lambda q: (*times(q), q.energy_balance_residual), p, (0, 0, {}, 0)
+        lambda q: (*times(q), q.energy_balance_residual, q.mr_work_J), p, (0, 0, {}, 0, 0)
     )
     _close(values(quick), values(default), rtol=1e-9)
     _close(times(quick), times(default), rtol=1e-6)
     np.testing.assert_allclose(
         quick.energy_balance_residual, default.energy_balance_residual, rtol=0, atol=1e-12
     )
+    energy_scale = float(np.max(default.mr_energy_paper_J))
+    np.testing.assert_allclose(quick.mr_work_J, default.mr_work_J, atol=1e-11 * energy_scale)
