@@ -62,6 +62,7 @@ _TRACE_CONFIG = (
 
 log = logging.getLogger(__name__)
 _compiled: collections.OrderedDict = collections.OrderedDict()
+_failed: set[str] = set()  # keys whose export or load failed in this process
 counts = collections.Counter()  # "exported", "loaded", "reused", "unkeyed", "failed"
 
 
@@ -210,10 +211,13 @@ def stored_call(fn, device, args, compiler_options=None, fallback=None):
     if key is None:
         counts["unkeyed"] += 1
         return fallback(*args)
+    if key in _failed:
+        return fallback(*args)
     try:
         compiled, out_tree = _program(key, fn, arrays, static, compiler_options, folder)
     except Exception as error:  # noqa: BLE001  (not exportable: the fallback raises what is real)
         counts["failed"] += 1
+        _failed.add(key)  # not tried again in this process
         log.info("jaxcrash: call not stored (%s: %s)", type(error).__name__, error)
         return fallback(*args)
     return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(arrays)))

@@ -22,6 +22,7 @@ def store_in(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXCRASH_CACHE", str(tmp_path))
     monkeypatch.setattr(store, "_compiled", type(store._compiled)())
     monkeypatch.setattr(store, "counts", type(store.counts)())
+    monkeypatch.setattr(store, "_failed", set())
     return tmp_path / "programs"
 
 
@@ -121,3 +122,17 @@ def test_a_new_process_reuses_the_program_without_tracing(store_in):
     assert runs[0]["counts"] == {"exported": 1}
     assert runs[1]["counts"] == {"loaded": 1}
     assert runs[1]["peak"] == runs[0]["peak"] and runs[1]["mr"] == runs[0]["mr"]
+
+
+def _doubled_on_the_host(x):
+    """A host callback: runs, but cannot be exported."""
+    shape = jax.ShapeDtypeStruct(x.shape, x.dtype)
+    return jax.pure_callback(lambda v: np.asarray(v) * 2.0, shape, x)
+
+
+def test_a_call_that_cannot_be_exported_runs_unstored_and_is_not_retried(store_in):
+    x = jax.numpy.arange(3.0)
+    for _ in range(2):
+        out = store.stored_call(_doubled_on_the_host, jax.devices()[0], (x,))
+        np.testing.assert_array_equal(out, 2.0 * np.arange(3.0))
+    assert store.counts["failed"] == 1 and not _programs(store_in)
