@@ -351,6 +351,24 @@ def cpu_mhz() -> float:
     return 2500.0
 
 
+def float64_flops_per_cycle() -> tuple[int, str]:
+    """Upper bound of one core's float64 FLOP per cycle from its vector extensions (Linux's
+    CPU flags): two FMA units of the widest vectors it has."""
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    if "avx512f" in flags:
+        return 32, "two AVX-512 FMA units"
+    if {"avx2", "fma"} <= flags:
+        return 16, "two 256-bit FMA units (AVX2)"
+    return 4, "SSE2, one add and one multiply unit"
+
+
 def machine() -> str:
     import diffrax
     import jax
@@ -648,7 +666,8 @@ def main():
     ]
     lines += [f"| {k} | {v:.2f} |" for k, v in startup.items()]
     mhz = cpu_mhz()
-    peak_gflops = 32 * mhz / 1e3
+    per_cycle, units = float64_flops_per_cycle()
+    peak_gflops = per_cycle * mhz / 1e3
     per_step_ns = (
         1e9 / (n_engine / engines[("default", 1)]["seconds"]) / engines[("default", 1)]["steps"]
     )
@@ -661,7 +680,7 @@ def main():
             f"tracker, from the compiled step's cost analysis). At the measured "
             f"{per_step_ns:,.0f} ns per lane-step on one device that is "
             f"{flops / per_step_ns:.2f} GFLOP/s; the float64 limit of one core is "
-            f"{peak_gflops:.0f} GFLOP/s (32 FLOP per cycle with two AVX-512 FMA units at "
+            f"{peak_gflops:.0f} GFLOP/s ({per_cycle} FLOP per cycle with {units} at "
             f"{mhz:,.0f} MHz), so the engine reaches {100 * flops / per_step_ns / peak_gflops:.1f} % "
             "of it. It is bound by memory traffic between XLA's CPU kernels and their overhead, "
             "not by arithmetic (`README.md`)."
