@@ -63,6 +63,7 @@ _TRACE_CONFIG = (
 log = logging.getLogger(__name__)
 _compiled: collections.OrderedDict = collections.OrderedDict()
 _failed: set[str] = set()  # keys whose export or load failed in this process
+_keys: dict = {}  # the keys of the calls seen in this process (`_memo_key`)
 counts = collections.Counter()  # "exported", "loaded", "reused", "unkeyed", "failed"
 
 
@@ -119,6 +120,30 @@ def _call_key(fn, device, arrays, static) -> str | None:
     if _ADDRESS.search(text) or "<locals>" in text or "<lambda>" in text:
         return None
     return hashlib.sha256((_environment_digest() + text).encode()).hexdigest()
+
+
+def _memo_key(fn, device, arrays, static) -> str | None:
+    """`_call_key`, remembered for the process by the inputs' hashable structure (the same
+    equality JAX's own jit cache uses for static arguments): computing the text of the static
+    part takes a few ms, a lot next to one small solve."""
+    leaves = jax.tree.leaves(arrays)
+    try:
+        fast = (
+            fn,
+            device,
+            jax.tree.structure(static),
+            tuple(map(type, jax.tree.leaves(static))),
+            tuple(jax.tree.leaves(static)),
+            jax.tree.structure(arrays),
+            tuple((x.shape, x.dtype, bool(getattr(x, "weak_type", False))) for x in leaves),
+            tuple(getattr(jax.config, name) for name in _TRACE_CONFIG),
+        )
+        if fast in _keys:
+            return _keys[fast]
+    except TypeError:  # an unhashable static leaf
+        return _call_key(fn, device, arrays, static)
+    _keys[fast] = key = _call_key(fn, device, arrays, static)
+    return key
 
 
 def _export(fn, arrays, static):
@@ -207,7 +232,7 @@ def stored_call(fn, device, args, compiler_options=None, fallback=None):
     if folder is None or jax.config.jax_disable_jit or device != jax.devices()[0]:
         return fallback(*args)
     arrays, static = eqx.partition(args, eqx.is_array)
-    key = _call_key(fn, device, arrays, static)
+    key = _memo_key(fn, device, arrays, static)
     if key is None:
         counts["unkeyed"] += 1
         return fallback(*args)
