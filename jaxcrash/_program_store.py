@@ -98,6 +98,17 @@ def _describe(leaf) -> str:
     return repr(leaf)
 
 
+def _array_types(arrays) -> tuple:
+    """(shape, dtype, weak type) of every array leaf: what a trace sees of the arrays."""
+    return tuple(
+        (x.shape, x.dtype, bool(getattr(x, "weak_type", False))) for x in jax.tree.leaves(arrays)
+    )
+
+
+def _trace_settings() -> tuple:
+    return tuple(getattr(jax.config, name) for name in _TRACE_CONFIG)
+
+
 def _call_key(fn, device, arrays, static) -> str | None:
     """The key of a call (see the module doc), or None where its static part has no stable
     text."""
@@ -107,13 +118,8 @@ def _call_key(fn, device, arrays, static) -> str | None:
             str(jax.tree.structure(static)),
             repr([_describe(leaf) for leaf in jax.tree.leaves(static)]),
             str(jax.tree.structure(arrays)),
-            repr(
-                [
-                    (x.shape, str(x.dtype), bool(getattr(x, "weak_type", False)))
-                    for x in jax.tree.leaves(arrays)
-                ]
-            ),
-            repr([getattr(jax.config, name) for name in _TRACE_CONFIG]),
+            repr(_array_types(arrays)),
+            repr(_trace_settings()),
             f"{device.platform} {device.device_kind}",
         ]
     )
@@ -126,17 +132,17 @@ def _memo_key(fn, device, arrays, static) -> str | None:
     """`_call_key`, remembered for the process by the inputs' hashable structure (the same
     equality JAX's own jit cache uses for static arguments): computing the text of the static
     part takes a few ms, a lot next to one small solve."""
-    leaves = jax.tree.leaves(arrays)
+    static_leaves = jax.tree.leaves(static)
     try:
         fast = (
             fn,
             device,
             jax.tree.structure(static),
-            tuple(map(type, jax.tree.leaves(static))),
-            tuple(jax.tree.leaves(static)),
+            tuple(map(type, static_leaves)),
+            tuple(static_leaves),
             jax.tree.structure(arrays),
-            tuple((x.shape, x.dtype, bool(getattr(x, "weak_type", False))) for x in leaves),
-            tuple(getattr(jax.config, name) for name in _TRACE_CONFIG),
+            _array_types(arrays),
+            _trace_settings(),
         )
         if fast in _keys:
             return _keys[fast]
