@@ -2,11 +2,13 @@
 
 The persistent compilation cache (`jaxcrash._runtime`) saves only XLA's compilation. Before
 that, each new process traces the solve and lowers it to StableHLO. In a one-scenario
-`jaxcrash simulate` on a 2-core machine, tracing takes about 1.8 s and lowering 0.7 s; XLA's
-cached code then loads in 0.5 s. So the first untraced call of an ensemble on one device is
-exported (`jax.export`) and its serialized program is stored in the cache folder
-(`.../jaxcrash/programs`). A later process with the same call deserializes it, lowers only
-the call of it (about 0.3 s) and takes the compiled code from XLA's cache.
+`jaxcrash simulate` on a 2-core machine, tracing takes about 1.5-1.8 s and lowering 0.6 s;
+XLA's cached code then loads in 0.5 s. So the first untraced call of an ensemble on one device
+is exported (`jax.export`) and its serialized program is stored in the cache folder
+(`.../jaxcrash/programs`, `<key>.jaxprogram`), with the executable compiled from it (below).
+A later process with the same call loads the executable; where there is none (another
+machine), it deserializes the program, lowers only the call of it (about 0.3 s) and compiles
+it.
 
 **Key.** The program depends on the inputs' structure, shapes and dtypes, not on their values.
 So the key is a SHA-256 of:
@@ -24,33 +26,54 @@ has no stable text (a closure, an object shown by address) are not stored; they 
 What the key cannot see is a function of the package replaced while it runs (a monkeypatch in
 a test or a notebook): run such code with `JAXCRASH_CACHE=0`.
 
-**Safety.** A stored program is only StableHLO: it holds no machine code. Files are written
-to a temporary name and then renamed into place. A file that does not load is removed, and the
-call is exported again. `JAXCRASH_CACHE=0` turns the store off along with the compilation
-cache. A program file is loaded with `pickle`, as JAX's own cache does with compiled code, so
-the cache folder must be the user's own.
+**Compiled executables.** Beside the program, the executable XLA compiled from it is stored
+(`jax.experimental.serialize_executable`, in `<key>.jaxexe`), under a key that adds the
+compiler options and the CPU's model and instruction-set flags. A later process loads it
+directly (0.45 s for a one-scenario solve) and so also skips lowering the program and XLA's
+cache lookup. Two things make that safe:
+- Code that XLA loaded from JAX's persistent cache does not serialize whole (run after loading,
+  it fails with "Function ... not found"). So a program whose executable is to be stored is
+  compiled with that cache off, and a compile that hit the cache anyway is never stored.
+- An executable that makes custom calls needs their function tables filled in. For jaxlib's
+  LAPACK kernels (a linear solve, as in diffrax's implicit solvers) that happens only when a
+  process lowers one, so a process that loads an executable fills it in first; without it the
+  call crashes the process. Executables with any other custom call are not stored.
+
+**Safety.** A stored program is StableHLO, with no machine code; an executable is for one
+machine kind and one jaxlib. Files are written to a temporary name and then renamed into place.
+An executable's bytes carry their SHA-256, checked before they reach XLA. A file that does not
+load is removed, and the call is exported or compiled again. `JAXCRASH_CACHE=0` turns the
+store off along with the compilation cache. The files are loaded with `pickle`, as JAX's own
+cache does with compiled code, so the cache folder must be the user's own.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import functools
 import hashlib
 import logging
 import os
 import pickle
+import platform
 import re
 import tempfile
+import zlib
 from pathlib import Path
 
 import equinox as eqx
 import jax
+from jax.experimental import serialize_executable
+from jax.experimental.compilation_cache import compilation_cache
 
 from . import _runtime
 
-FORMAT = 1  # of the stored files; a change invalidates every stored program
+FORMAT = 2  # of the stored files; a change invalidates every stored program
 MEMORY_SLOTS = 16  # compiled programs kept in this process (most recently used)
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+_CUSTOM_CALL = re.compile(r"custom_call @([\w.$-]+)")
+_PREPARED_CUSTOM_CALLS = re.compile(r"lapack_\w+")  # see `_prepare_custom_calls`
 _LIBRARIES = ("jax", "jaxlib", "diffrax", "equinox", "lineax")
 # JAX settings that change what a trace produces.
 _TRACE_CONFIG = (
@@ -64,7 +87,8 @@ log = logging.getLogger(__name__)
 _compiled: collections.OrderedDict = collections.OrderedDict()
 _failed: set[str] = set()  # keys whose export or load failed in this process
 _keys: dict = {}  # the keys of the calls seen in this process (`_memo_key`)
-counts = collections.Counter()  # "exported", "loaded", "reused", "unkeyed", "failed"
+# "exported", "loaded" (a program), "executable" (loaded), "reused", "unkeyed", "failed"
+counts = collections.Counter()
 
 
 def store_dir() -> Path | None:
@@ -167,10 +191,7 @@ def _export(fn, arrays, static):
     return exported, skeleton
 
 
-def _write(path: Path, exported, skeleton) -> None:
-    payload = pickle.dumps(
-        {"format": FORMAT, "program": bytes(exported.serialize()), "outputs": skeleton}
-    )
+def _write(path: Path, payload: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
     try:
@@ -182,45 +203,176 @@ def _write(path: Path, exported, skeleton) -> None:
         raise
 
 
-def _read(path: Path):
-    """(Exported, output skeleton) from a stored file, or None where there is none or it does
-    not load (then it is removed)."""
+def _read(path: Path, load):
+    """`load(payload)` of a stored file, or None where there is none or it does not load (then
+    it is removed)."""
     try:
         payload = pickle.loads(path.read_bytes())
         if payload.get("format") != FORMAT:
             raise ValueError(f"format {payload.get('format')!r}")
-        return jax.export.deserialize(bytearray(payload["program"])), payload["outputs"]
+        return load(payload)
     except FileNotFoundError:
         return None
-    except Exception as error:  # noqa: BLE001  (a damaged or foreign file: export again)
-        log.warning("jaxcrash: stored program %s does not load (%s); exporting again", path, error)
+    except Exception as error:  # noqa: BLE001  (a damaged or foreign file: make it again)
+        log.warning("jaxcrash: stored program %s does not load (%s); making it again", path, error)
         path.unlink(missing_ok=True)
         return None
 
 
-def _program(key, fn, arrays, static, compiler_options, folder: Path):
+def _program_payload(exported, skeleton) -> bytes:
+    return pickle.dumps(
+        {"format": FORMAT, "program": bytes(exported.serialize()), "outputs": skeleton}
+    )
+
+
+def _load_program(payload):
+    """(Exported, output skeleton) of a stored program."""
+    return jax.export.deserialize(bytearray(payload["program"])), payload["outputs"]
+
+
+@functools.cache
+def _machine() -> str:
+    """The CPU's architecture, model and instruction-set flags: what compiled code is for."""
+    text = [platform.machine(), platform.processor()]
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        info = []
+    for field in ("model name", "flags"):
+        text += [line for line in info if line.startswith(field)][:1]
+    return "\n".join(text)
+
+
+def _executable_path(folder: Path, key: str, compiler_options) -> Path:
+    text = f"{key}\n{sorted((compiler_options or {}).items())!r}\n{_machine()}"
+    return folder / f"{hashlib.sha256(text.encode()).hexdigest()}.jaxexe"
+
+
+def _prepare_custom_calls() -> None:
+    """Fill in jaxlib's LAPACK function table, as lowering a linear solve does (private to
+    jax; a jax without it raises, and the executable is then not used)."""
+    from jax._src.lax import linalg
+
+    linalg.initialize_lapack()
+
+
+def _custom_calls(exported) -> list[str]:
+    return sorted(set(_CUSTOM_CALL.findall(exported.mlir_module())))
+
+
+def _storable(exported) -> bool:
+    """Whether the executable of a program can be stored: not where it makes custom calls
+    that a new process cannot prepare (`_prepare_custom_calls`)."""
+    return all(_PREPARED_CUSTOM_CALLS.fullmatch(target) for target in _custom_calls(exported))
+
+
+def _executable_payload(compiled, exported, skeleton) -> bytes:
+    """The stored form of a compiled executable (of a `_storable` program)."""
+    targets = _custom_calls(exported)
+    executable, in_tree, out_tree = serialize_executable.serialize(compiled)
+    return pickle.dumps(
+        {
+            "format": FORMAT,
+            "executable": zlib.compress(executable, 1),
+            "sha256": hashlib.sha256(executable).hexdigest(),
+            "custom_calls": targets,
+            "trees": (in_tree, out_tree),
+            "outputs": skeleton,
+        }
+    )
+
+
+def _load_executable(payload, device):
+    """(compiled executable, output structure) of a stored executable, loaded on `device`."""
+    executable = zlib.decompress(payload["executable"])
+    if hashlib.sha256(executable).hexdigest() != payload["sha256"]:
+        raise ValueError("damaged executable (its SHA-256 does not match)")
+    if payload["custom_calls"]:
+        _prepare_custom_calls()
+    compiled = serialize_executable.deserialize_and_load(
+        executable, *payload["trees"], execution_devices=[device]
+    )
+    return compiled, jax.tree.structure(payload["outputs"])
+
+
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the event JAX records for each hit
+
+
+@contextlib.contextmanager
+def _without_compilation_cache():
+    """JAX's persistent compilation cache off for the compilations inside (the cache is set up
+    again, as configured, for the next compilation after)."""
+    enabled = jax.config.jax_enable_compilation_cache
+    compilation_cache.reset_cache()
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        yield
+    finally:
+        compilation_cache.reset_cache()
+        jax.config.update("jax_enable_compilation_cache", enabled)
+
+
+def _compile(exported, leaves, compiler_options, fresh: bool):
+    """(compiled program, whether XLA compiled it now). `fresh`: compile without JAX's
+    persistent compilation cache, for an executable to be stored. Only fresh code is whole: an
+    executable loaded from that cache and serialized again fails when run ("Function ... not
+    found"); a cache hit is therefore detected and such code never stored."""
+    hits = []
+
+    def listen(event, **_):
+        if event == _CACHE_HIT:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(listen)
+    try:
+        with _without_compilation_cache() if fresh else contextlib.nullcontext():
+            compiled = jax.jit(exported.call).lower(*leaves).compile(compiler_options)
+    finally:
+        jax.monitoring.unregister_event_listener(listen)
+    return compiled, not hits
+
+
+def _store(path: Path, payload: bytes | None) -> None:
+    if payload is None:
+        return
+    try:
+        _write(path, payload)
+    except OSError as error:  # a read-only cache folder: run without storing
+        log.info("jaxcrash: cannot store %s (%s)", path, error)
+
+
+def _program(key, fn, device, arrays, static, compiler_options, folder: Path):
     """The compiled program of a call and its output structure: from this process's memory,
-    from the store, or exported now (and stored)."""
+    from the stored executable, or compiled from the stored program or one exported now (and
+    both stored)."""
     slot = (key, repr(sorted((compiler_options or {}).items())))
     if slot in _compiled:
         _compiled.move_to_end(slot)
         counts["reused"] += 1
         return _compiled[slot]
-    path = folder / f"{key}.jaxprogram"
-    found = _read(path)
-    if found is None:
-        exported, skeleton = _export(fn, arrays, static)
-        try:
-            _write(path, exported, skeleton)
-        except OSError as error:  # a read-only cache folder: run without storing
-            log.info("jaxcrash: cannot store program in %s (%s)", folder, error)
-        counts["exported"] += 1
+    executable_path = _executable_path(folder, key, compiler_options)
+    entry = _read(executable_path, functools.partial(_load_executable, device=device))
+    if entry is not None:
+        counts["executable"] += 1
     else:
-        exported, skeleton = found
-        counts["loaded"] += 1
-    leaves = jax.tree.leaves(arrays)
-    compiled = jax.jit(exported.call).lower(*leaves).compile(compiler_options)
-    entry = (compiled, jax.tree.structure(skeleton))
+        path = folder / f"{key}.jaxprogram"
+        found = _read(path, _load_program)
+        if found is None:
+            exported, skeleton = _export(fn, arrays, static)
+            _store(path, _program_payload(exported, skeleton))
+            counts["exported"] += 1
+        else:
+            exported, skeleton = found
+            counts["loaded"] += 1
+        storable = _storable(exported)
+        leaves = jax.tree.leaves(arrays)
+        compiled, fresh = _compile(exported, leaves, compiler_options, fresh=storable)
+        try:
+            if storable and fresh:
+                _store(executable_path, _executable_payload(compiled, exported, skeleton))
+        except Exception as error:  # noqa: BLE001  (not serializable: the program still serves)
+            log.info("jaxcrash: executable not stored (%s: %s)", type(error).__name__, error)
+        entry = (compiled, jax.tree.structure(skeleton))
     _compiled[slot] = entry
     while len(_compiled) > MEMORY_SLOTS:
         _compiled.popitem(last=False)
@@ -245,7 +397,7 @@ def stored_call(fn, device, args, compiler_options=None, fallback=None):
     if key in _failed:
         return fallback(*args)
     try:
-        compiled, out_tree = _program(key, fn, arrays, static, compiler_options, folder)
+        compiled, out_tree = _program(key, fn, device, arrays, static, compiler_options, folder)
     except Exception as error:  # noqa: BLE001  (not exportable: the fallback raises what is real)
         counts["failed"] += 1
         _failed.add(key)  # not tried again in this process

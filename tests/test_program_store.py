@@ -18,16 +18,29 @@ KMH = 1 / 3.6
 
 @pytest.fixture
 def store_in(tmp_path, monkeypatch):
-    """An empty store in `tmp_path`, with nothing compiled in memory and fresh counts."""
+    """An empty store in `tmp_path`, with nothing compiled in memory, fresh counts and an
+    empty XLA compilation cache beside it (as a first run has: an executable is stored only
+    where XLA compiled it, not where it came from that cache)."""
+    from jax.experimental.compilation_cache import compilation_cache
+
     monkeypatch.setenv("JAXCRASH_CACHE", str(tmp_path))
     monkeypatch.setattr(store, "_compiled", type(store._compiled)())
     monkeypatch.setattr(store, "counts", type(store.counts)())
     monkeypatch.setattr(store, "_failed", set())
-    return tmp_path / "programs"
+    previous = jax.config.jax_compilation_cache_dir
+    compilation_cache.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
+    yield tmp_path / "programs"
+    compilation_cache.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", previous)
 
 
-def _programs(folder):
-    return sorted(folder.glob("*.jaxprogram")) if folder.exists() else []
+def _programs(folder, suffix=".jaxprogram"):
+    return sorted(folder.glob(f"*{suffix}")) if folder.exists() else []
+
+
+def _executables(folder):
+    return _programs(folder, ".jaxexe")
 
 
 def _same(a, b):
@@ -49,13 +62,31 @@ def test_a_call_is_exported_once_then_reused_with_identical_results(store_in, mo
     # Other values of the same shapes: the same program, from memory.
     other = jc.peaks(model, 40 * KMH, 1.0)
     assert store.counts["reused"] == 1 and len(_programs(store_in)) == 1
-    # A new process's view: nothing compiled in memory, the program read from the store.
+    # A new process's view: nothing compiled in memory, the executable read from the store.
+    assert len(_executables(store_in)) == 1
     store._compiled.clear()
     again = jc.peaks(model, 56 * KMH, 2.5)
-    assert store.counts["loaded"] == 1 and store.counts["exported"] == 1
+    assert store.counts["executable"] == 1 and store.counts["exported"] == 1
     _same(again, first)
+    # Without the executable (as on another machine): compiled from the stored program.
+    store._compiled.clear()
+    _executables(store_in)[0].unlink()
+    from_program = jc.peaks(model, 56 * KMH, 2.5)
+    assert store.counts["loaded"] == 1 and len(_executables(store_in)) == 1
+    _same(from_program, first)
     _same(_unstored(monkeypatch, jc.peaks, model, 56 * KMH, 2.5), first)
     _same(_unstored(monkeypatch, jc.peaks, model, 40 * KMH, 1.0), other)
+
+
+def test_code_from_the_compilation_cache_is_never_taken_for_fresh(store_in):
+    """XLA's code loaded from JAX's persistent cache does not serialize whole, so a compile
+    that hit the cache is reported as not fresh (and its executable is not stored)."""
+    x = jax.numpy.linspace(0.0, 1.0, 7)
+    exported = jax.export.export(jax.jit(lambda v: jax.numpy.sin(v) * 3.0))(x)
+    _, first = store._compile(exported, [x], None, fresh=False)
+    _, again = store._compile(exported, [x], None, fresh=False)
+    _, bypassed = store._compile(exported, [x], None, fresh=True)
+    assert (first, again, bypassed) == (True, False, True)
 
 
 def test_what_changes_the_program_changes_the_key(store_in):
@@ -73,12 +104,57 @@ def test_a_damaged_program_is_replaced(store_in, caplog):
     expected = jc.peaks(model, 56 * KMH, 2.5)
     (path,) = _programs(store_in)
     path.write_bytes(b"not a program")
+    _executables(store_in)[0].unlink()
     store._compiled.clear()
     with caplog.at_level("WARNING", logger=store.__name__):
         got = jc.peaks(model, 56 * KMH, 2.5)
     assert "does not load" in caplog.text
     assert store.counts["exported"] == 2 and path.stat().st_size > 1000
     _same(got, expected)
+
+
+def test_a_damaged_executable_is_never_run_and_is_replaced(store_in, caplog):
+    """Flipped bytes inside the compressed machine code fail its SHA-256 before XLA sees them:
+    the call is compiled again from the stored program, and the executable replaced."""
+    import pickle
+    import zlib
+
+    model = jc.ProposedModel()
+    expected = jc.peaks(model, 56 * KMH, 2.5)
+    (path,) = _executables(store_in)
+    payload = pickle.loads(path.read_bytes())
+    code = bytearray(zlib.decompress(payload["executable"]))
+    code[len(code) // 2] ^= 0xFF
+    payload["executable"] = zlib.compress(bytes(code))
+    path.write_bytes(pickle.dumps(payload))
+    store._compiled.clear()
+    with caplog.at_level("WARNING", logger=store.__name__):
+        got = jc.peaks(model, 56 * KMH, 2.5)
+    assert "SHA-256" in caplog.text
+    assert store.counts["loaded"] == 1 and store.counts["executable"] == 0
+    _same(got, expected)
+    store._compiled.clear()
+    _same(jc.peaks(model, 56 * KMH, 2.5), expected)
+    assert store.counts["executable"] == 1  # the replacement
+
+
+class _ExportedWith:
+    """Stands in for a `jax.export.Exported` whose module makes the given custom calls."""
+
+    def __init__(self, *targets):
+        self.text = "\n".join(f"%0 = stablehlo.custom_call @{t}(%arg0)" for t in targets)
+
+    def mlir_module(self):
+        return self.text
+
+
+def test_executables_with_custom_calls_a_new_process_cannot_prepare_are_not_stored():
+    """Only LAPACK's custom calls are prepared before a stored executable runs; any other
+    would find its function table empty in a new process, so no executable is made."""
+    assert store._storable(_ExportedWith())
+    assert store._storable(_ExportedWith("lapack_dgetrf_ffi", "lapack_dtrsm_ffi"))
+    assert not store._storable(_ExportedWith("some_kernel_ffi"))
+    assert not store._storable(_ExportedWith("lapack_dgetrf_ffi", "other"))
 
 
 def test_caching_off_stores_nothing(tmp_path, monkeypatch):
@@ -102,8 +178,8 @@ def test_a_call_without_a_stable_key_runs_unstored(store_in):
 
 
 def test_a_new_process_reuses_the_program_without_tracing(store_in):
-    """A second process loads the stored program (no export, so no trace of the solve) and
-    gives the first process's answer."""
+    """A second process loads the stored executable (no trace of the solve, no compilation)
+    and gives the first process's answer."""
     script = (
         "import json, jaxcrash as jc; from jaxcrash import _program_store as s; "
         "p = jc.peaks(jc.ProposedModel(), 56 / 3.6, 2.5); "
@@ -120,8 +196,34 @@ def test_a_new_process_reuses_the_program_without_tracing(store_in):
         for _ in range(2)
     ]
     assert runs[0]["counts"] == {"exported": 1}
-    assert runs[1]["counts"] == {"loaded": 1}
+    assert runs[1]["counts"] == {"executable": 1}
     assert runs[1]["peak"] == runs[0]["peak"] and runs[1]["mr"] == runs[0]["mr"]
+
+
+def test_a_stored_executable_with_lapack_calls_runs_in_a_new_process(store_in):
+    """A linear solve calls LAPACK through jaxlib's function table, which a new process fills
+    in only when it lowers a solve. A process that loads the stored executable instead must
+    fill it in first (without that, the call crashes the process)."""
+    script = (
+        "import json, numpy as np, jax, jaxcrash; from jaxcrash import _program_store as s; "
+        "a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]); "
+        "b = np.array([1.0, 2.0, 3.0]); "
+        "x = s.stored_call(jax.numpy.linalg.solve, jax.devices()[0], (a, b)); "
+        "print(json.dumps({'counts': dict(s.counts), 'x': np.asarray(x).tolist()}))"
+    )
+    env = dict(os.environ, JAXCRASH_CACHE=str(store_in.parent))
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=False
+        )
+        for _ in range(2)
+    ]
+    assert [r.returncode for r in runs] == [0, 0], runs[1].stderr[-2000:]
+    first, second = (json.loads(r.stdout) for r in runs)
+    assert first["counts"] == {"exported": 1} and second["counts"] == {"executable": 1}
+    a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]])
+    np.testing.assert_allclose(second["x"], np.linalg.solve(a, [1.0, 2.0, 3.0]), rtol=1e-14)
+    assert second["x"] == first["x"]
 
 
 def _doubled_on_the_host(x):
