@@ -255,42 +255,31 @@ def lu_solve(lu: dict, b: list, pattern: SparsityPattern) -> list:
 
 
 def dense_lu_factor(entries: dict, scale, pattern: SparsityPattern):
-    """Dense LU factors (Doolittle, no pivoting, as `lu_factor`) of I - scale * J for every
-    lane, as one (n, n, N) array, eliminated column by column in a `fori_loop`: slower to run
-    than `lu_factor` for thousands of lanes, much faster to compile (single scenarios and
-    small batches). Plain array operations, so the program makes no LAPACK call (a LAPACK
-    call needs scipy imported to run, 0.25 s of a start-up)."""
+    """The inverse of I - scale * J for every lane, as one (n, n, N) array, by Gauss-Jordan
+    elimination in place (no pivoting, as `lu_factor`), one column per `fori_loop` iteration:
+    slower to run than `lu_factor` for thousands of lanes, much faster to compile (single
+    scenarios and small batches). Every solve with it is then one product (`dense_lu_solve`)
+    instead of two triangular loops. Plain array operations, so the program makes no LAPACK
+    call (a LAPACK call needs scipy imported to run, 0.25 s of a start-up)."""
     n = pattern.n
     zero = jnp.zeros_like(next(iter(entries.values())))
     jac = jnp.stack([jnp.stack([entries.get((i, j), zero) for j in range(n)]) for i in range(n)])
-    later = (jnp.arange(n) > jnp.arange(n)[:, None])[:, :, None]  # later[k, i]: i > k
 
     def eliminate(k, m):
-        pivot_row = m[k]  # (n, N)
-        factors = jnp.where(later[k], m[:, k] / pivot_row[k], 0.0)  # rows below the pivot
-        m = m - factors[:, None] * jnp.where(later[k], pivot_row, 0.0)[None]
-        return m.at[:, k].set(jnp.where(later[k], factors, m[:, k]))
+        inv_pivot = 1.0 / m[k, k]  # (N,)
+        row = (m[k] * inv_pivot).at[k].set(inv_pivot)  # (n, N)
+        column = m[:, k]
+        m = (m - column[:, None] * row[None]).at[:, k].set(-column * inv_pivot)
+        return m.at[k].set(row)
 
     matrix = jnp.eye(n, dtype=jac.dtype)[:, :, None] - scale * jac
     return jax.lax.fori_loop(0, n, eliminate, matrix)
 
 
-def dense_lu_solve(lu, b: list, pattern: SparsityPattern) -> list:
-    """Solve with the factors of `dense_lu_factor` for right-hand side rows `b` (n arrays
-    (N,)), row by row in a `fori_loop` each way."""
-    n = pattern.n
-    rows = jnp.arange(n)[:, None]
-
-    def forward(i, x):  # unit lower triangle
-        return x.at[i].add(-jnp.sum(jnp.where(rows < i, lu[i] * x, 0.0), axis=0))
-
-    def backward(step, x):
-        i = n - 1 - step
-        row = lu[i]
-        return x.at[i].set((x[i] - jnp.sum(jnp.where(rows > i, row * x, 0.0), axis=0)) / row[i])
-
-    x = jax.lax.fori_loop(0, n, forward, jnp.stack(b))
-    return list(jnp.unstack(jax.lax.fori_loop(0, n, backward, x)))
+def dense_lu_solve(inverse, b: list, pattern: SparsityPattern) -> list:
+    """Solve with the inverse of `dense_lu_factor` for right-hand side rows `b` (n arrays
+    (N,))."""
+    return list(jnp.unstack(jnp.sum(inverse * jnp.stack(b)[None], axis=1)))
 
 
 class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
@@ -306,7 +295,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
       and marked dead.
     - `unroll_stages`: write the stages out (faster to run) instead of looping over them
       (faster to compile).
-    - `dense_factor`: factor I - h gamma J as a dense matrix in a loop over its columns
+    - `dense_factor`: invert I - h gamma J as a dense matrix in a loop over its columns
       (`dense_lu_factor`) instead of the sparse elimination written out entry by entry (much
       faster to compile, slower to run for large ensembles).
     - `rate_tolerance`, `rate_rows`, `rate_factor`: the rates dy/dt of the state rows
