@@ -74,6 +74,7 @@ MEMORY_SLOTS = 16  # compiled programs kept in this process (most recently used)
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _CUSTOM_CALL = re.compile(r"custom_call @([\w.$-]+)")
 _PREPARED_CUSTOM_CALLS = re.compile(r"lapack_\w+")  # see `_prepare_custom_calls`
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the event JAX records for each hit
 _LIBRARIES = ("jax", "jaxlib", "diffrax", "equinox", "lineax")
 # JAX settings that change what a trace produces.
 _TRACE_CONFIG = (
@@ -257,18 +258,18 @@ def _prepare_custom_calls() -> None:
 
 
 def _custom_calls(exported) -> list[str]:
+    """The targets of a program's custom calls."""
     return sorted(set(_CUSTOM_CALL.findall(exported.mlir_module())))
 
 
-def _storable(exported) -> bool:
-    """Whether the executable of a program can be stored: not where it makes custom calls
-    that a new process cannot prepare (`_prepare_custom_calls`)."""
-    return all(_PREPARED_CUSTOM_CALLS.fullmatch(target) for target in _custom_calls(exported))
+def _storable(targets: list[str]) -> bool:
+    """Whether the executable of a program with custom calls to `targets` can be stored: not
+    where a new process cannot prepare one of them (`_prepare_custom_calls`)."""
+    return all(_PREPARED_CUSTOM_CALLS.fullmatch(target) for target in targets)
 
 
-def _executable_payload(compiled, exported, skeleton) -> bytes:
+def _executable_payload(compiled, targets: list[str], skeleton) -> bytes:
     """The stored form of a compiled executable (of a `_storable` program)."""
-    targets = _custom_calls(exported)
     executable, in_tree, out_tree = serialize_executable.serialize(compiled)
     return pickle.dumps(
         {
@@ -293,9 +294,6 @@ def _load_executable(payload, device):
         executable, *payload["trees"], execution_devices=[device]
     )
     return compiled, jax.tree.structure(payload["outputs"])
-
-
-_CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the event JAX records for each hit
 
 
 @contextlib.contextmanager
@@ -332,9 +330,7 @@ def _compile(exported, leaves, compiler_options, fresh: bool):
     return compiled, not hits
 
 
-def _store(path: Path, payload: bytes | None) -> None:
-    if payload is None:
-        return
+def _store(path: Path, payload: bytes) -> None:
     try:
         _write(path, payload)
     except OSError as error:  # a read-only cache folder: run without storing
@@ -364,12 +360,13 @@ def _program(key, fn, device, arrays, static, compiler_options, folder: Path):
         else:
             exported, skeleton = found
             counts["loaded"] += 1
-        storable = _storable(exported)
+        targets = _custom_calls(exported)
+        storable = _storable(targets)
         leaves = jax.tree.leaves(arrays)
         compiled, fresh = _compile(exported, leaves, compiler_options, fresh=storable)
         try:
             if storable and fresh:
-                _store(executable_path, _executable_payload(compiled, exported, skeleton))
+                _store(executable_path, _executable_payload(compiled, targets, skeleton))
         except Exception as error:  # noqa: BLE001  (not serializable: the program still serves)
             log.info("jaxcrash: executable not stored (%s: %s)", type(error).__name__, error)
         entry = (compiled, jax.tree.structure(skeleton))

@@ -138,23 +138,16 @@ def test_a_damaged_executable_is_never_run_and_is_replaced(store_in, caplog):
     assert store.counts["executable"] == 1  # the replacement
 
 
-class _ExportedWith:
-    """Stands in for a `jax.export.Exported` whose module makes the given custom calls."""
-
-    def __init__(self, *targets):
-        self.text = "\n".join(f"%0 = stablehlo.custom_call @{t}(%arg0)" for t in targets)
-
-    def mlir_module(self):
-        return self.text
-
-
 def test_executables_with_custom_calls_a_new_process_cannot_prepare_are_not_stored():
     """Only LAPACK's custom calls are prepared before a stored executable runs; any other
     would find its function table empty in a new process, so no executable is made."""
-    assert store._storable(_ExportedWith())
-    assert store._storable(_ExportedWith("lapack_dgetrf_ffi", "lapack_dtrsm_ffi"))
-    assert not store._storable(_ExportedWith("some_kernel_ffi"))
-    assert not store._storable(_ExportedWith("lapack_dgetrf_ffi", "other"))
+    a, b = np.eye(3) * 2.0, np.ones(3)
+    solve = jax.export.export(jax.jit(jax.numpy.linalg.solve))(a, b)
+    targets = store._custom_calls(solve)
+    assert targets and all(t.startswith("lapack_") for t in targets)
+    assert store._storable(targets) and store._storable([])
+    assert not store._storable(["some_kernel_ffi"])
+    assert not store._storable([*targets, "other"])
 
 
 def test_caching_off_stores_nothing(tmp_path, monkeypatch):
