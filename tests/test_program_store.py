@@ -170,6 +170,20 @@ def test_a_call_without_a_stable_key_runs_unstored(store_in):
     assert store.counts["unkeyed"] == 1 and not _programs(store_in)
 
 
+def _twice_in_new_processes(script: str, store_in):
+    """Run `python -c script` in two new processes, one after the other, on the store
+    `store_in`; both must exit cleanly (a crash shows as a negative return code)."""
+    env = dict(os.environ, JAXCRASH_CACHE=str(store_in.parent))
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=False
+        )
+        for _ in range(2)
+    ]
+    assert [run.returncode for run in runs] == [0, 0], [run.stderr[-2000:] for run in runs]
+    return runs
+
+
 def test_a_new_process_reuses_the_program_without_tracing(store_in):
     """A second process loads the stored executable (no trace of the solve, no compilation)
     and gives the first process's answer."""
@@ -179,15 +193,7 @@ def test_a_new_process_reuses_the_program_without_tracing(store_in):
         "print(json.dumps({'counts': dict(s.counts), "
         "'peak': p.deceleration_ms2.tolist(), 'mr': float(p.force_N['mr'])}))"
     )
-    env = dict(os.environ, JAXCRASH_CACHE=str(store_in.parent))
-    runs = [
-        json.loads(
-            subprocess.run(
-                [sys.executable, "-c", script], env=env, check=True, capture_output=True, text=True
-            ).stdout
-        )
-        for _ in range(2)
-    ]
+    runs = [json.loads(run.stdout) for run in _twice_in_new_processes(script, store_in)]
     assert runs[0]["counts"] == {"exported": 1}
     assert runs[1]["counts"] == {"executable": 1}
     assert runs[1]["peak"] == runs[0]["peak"] and runs[1]["mr"] == runs[0]["mr"]
@@ -204,15 +210,7 @@ def test_a_stored_executable_with_lapack_calls_runs_in_a_new_process(store_in):
         "x = s.stored_call(jax.numpy.linalg.solve, jax.devices()[0], (a, b)); "
         "print(json.dumps({'counts': dict(s.counts), 'x': np.asarray(x).tolist()}))"
     )
-    env = dict(os.environ, JAXCRASH_CACHE=str(store_in.parent))
-    runs = [
-        subprocess.run(
-            [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=False
-        )
-        for _ in range(2)
-    ]
-    assert [r.returncode for r in runs] == [0, 0], runs[1].stderr[-2000:]
-    first, second = (json.loads(r.stdout) for r in runs)
+    first, second = (json.loads(run.stdout) for run in _twice_in_new_processes(script, store_in))
     assert first["counts"] == {"exported": 1} and second["counts"] == {"executable": 1}
     a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]])
     np.testing.assert_allclose(second["x"], np.linalg.solve(a, [1.0, 2.0, 3.0]), rtol=1e-14)
