@@ -254,13 +254,14 @@ def lu_solve(lu: dict, b: list, pattern: SparsityPattern) -> list:
     return x
 
 
-def dense_lu_factor(entries: dict, scale, pattern: SparsityPattern):
+def dense_inverse(entries: dict, scale, pattern: SparsityPattern):
     """The inverse of I - scale * J for every lane, as one (n, n, N) array, by Gauss-Jordan
     elimination in place (no pivoting, as `lu_factor`), one column per `fori_loop` iteration:
     slower to run than `lu_factor` for thousands of lanes, much faster to compile (single
-    scenarios and small batches). Every solve with it is then one product (`dense_lu_solve`)
-    instead of two triangular loops. Plain array operations, so the program makes no LAPACK
-    call (a LAPACK call needs scipy imported to run, 0.25 s of a start-up)."""
+    scenarios and small batches). Every solve with it is then one product
+    (`dense_inverse_solve`) instead of two triangular loops. Plain array operations, so the
+    program makes no LAPACK call (a LAPACK call needs scipy imported to run, 0.25 s of a
+    start-up)."""
     n = pattern.n
     zero = jnp.zeros_like(next(iter(entries.values())))
     jac = jnp.stack([jnp.stack([entries.get((i, j), zero) for j in range(n)]) for i in range(n)])
@@ -276,8 +277,8 @@ def dense_lu_factor(entries: dict, scale, pattern: SparsityPattern):
     return jax.lax.fori_loop(0, n, eliminate, matrix)
 
 
-def dense_lu_solve(inverse, b: list, pattern: SparsityPattern) -> list:
-    """Solve with the inverse of `dense_lu_factor` for right-hand side rows `b` (n arrays
+def dense_inverse_solve(inverse, b: list, pattern: SparsityPattern) -> list:
+    """Solve with the inverse of `dense_inverse` for right-hand side rows `b` (n arrays
     (N,))."""
     return list(jnp.unstack(jnp.sum(inverse * jnp.stack(b)[None], axis=1)))
 
@@ -296,7 +297,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     - `unroll_stages`: write the stages out (faster to run) instead of looping over them
       (faster to compile).
     - `dense_factor`: invert I - h gamma J as a dense matrix in a loop over its columns
-      (`dense_lu_factor`) instead of the sparse elimination written out entry by entry (much
+      (`dense_inverse`) instead of the sparse elimination written out entry by entry (much
       faster to compile, slower to run for large ensembles).
     - `rate_tolerance`, `rate_rows`, `rate_factor`: the rates dy/dt of the state rows
       `rate_rows` are held as well to `rate_factor` times the tolerances
@@ -350,7 +351,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         return solver_state[0]
 
     def _solve(self, lu, rhs: list) -> list:
-        return (dense_lu_solve if self.dense_factor else lu_solve)(lu, rhs, self.pattern)
+        return (dense_inverse_solve if self.dense_factor else lu_solve)(lu, rhs, self.pattern)
 
     def _implicit_part(self, jac, y_top):
         """J y on the implicit rows, from the sparse entries."""
@@ -434,7 +435,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         jac = {**constant, **self._jacobian(terms, t0, y0, args)}
         h = t1 - t0
         hg = h * tab.gamma
-        lu = (dense_lu_factor if self.dense_factor else lu_factor)(jac, hg, pattern)
+        lu = (dense_inverse if self.dense_factor else lu_factor)(jac, hg, pattern)
 
         if self.unroll_stages:
             stages_f = self._stages_unrolled(terms, t0, h, y0, args, f0, jac, lu)

@@ -172,8 +172,8 @@ class SolverSettings(eqx.Module):
                 )
             return solver
         # Small ensembles (single scenarios) are dominated by compile time, large ones by run
-        # time: loop over the stages and the dense LU's columns in the former, unroll the
-        # stages and the sparse LU in the latter.
+        # time: loop over the stages and invert the implicit block densely, column by column
+        # in a loop, in the former; unroll the stages and use the sparse LU in the latter.
         small = lanes <= SMALL_ENSEMBLE
         return LinearImplicitARK(
             jacobian_pattern(type(model), type(getattr(model, "control", None))),
