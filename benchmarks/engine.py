@@ -319,18 +319,18 @@ def flops_per_lane_step(lanes: int = 4096) -> float:
     import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash import _solve
+    from jaxcrash import _ensemble, _lanes
     from jaxcrash._tracking import PeakTracking
 
     speeds, volts = (jnp.asarray(a) for a in scenarios(lanes))
     model = jc.ProposedModel()
-    y0 = _solve.over_lanes(lambda m, s, v: m.initial_state(s, v))(model, speeds[None, :], volts)
+    y0 = _lanes.over_lanes(lambda m, s, v: m.initial_state(s, v))(model, speeds[None, :], volts)
     y = y0 + 1e-3 * jnp.asarray(np.random.default_rng(0).normal(size=y0.shape))
-    term = dfx.ODETerm(_solve._vector_field)
+    term = dfx.ODETerm(_lanes.vector_field)
     solver = PeakTracking(
-        jc.SolverSettings().resolved_solver(model, lanes),
-        observe=_solve._observe,
-        invariant=_solve._energy,
+        _ensemble.resolved_solver(jc.SolverSettings(), model, lanes),
+        observe=_lanes.observe,
+        invariant=_lanes.energy,
     )
     args = (model, volts)
     state = solver.init(term, 0.0, 0.3, y, args)

@@ -35,7 +35,16 @@ from ._params import MRParams as MRParams
 from ._params import VehicleParams as VehicleParams
 from ._solve import SolverSettings as SolverSettings
 from ._surrogates import smooth_max as smooth_max
-from ._tracking import PeakTracking as PeakTracking
 from ._trajectory import Trajectory as Trajectory
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    # `PeakTracking` is a diffrax solver: importing it imports diffrax, which `import jaxcrash`
+    # otherwise leaves until a solve is traced (see `jaxcrash._solve`).
+    if name == "PeakTracking":
+        from ._tracking import PeakTracking
+
+        return PeakTracking
+    raise AttributeError(f"module 'jaxcrash' has no attribute {name!r}")

@@ -24,6 +24,7 @@ from ._crash_metrics import (
     window_samples,
 )
 from ._inputs import check_t_end, prepare
+from ._lanes import model_axes
 from ._metrics import (
     STATUS_MESSAGES,
     STATUS_OK,
@@ -35,7 +36,6 @@ from ._models import AbstractCrashModel
 from ._solve import (
     DEFAULT_SETTINGS,
     SolverSettings,
-    _model_axes,
     chunk_history_and_peaks,
     chunk_peaks,
     chunk_trajectory,
@@ -58,7 +58,7 @@ def _peaks_chunk(lane_inputs, shared):
     tracked, y_end, status, stats = chunk_peaks(
         model, speed, voltage, t_end, settings, preenergised
     )
-    assemble = jax.vmap(peaks_from_tracking, in_axes=(_model_axes(model), -1, -1, 0))
+    assemble = jax.vmap(peaks_from_tracking, in_axes=(model_axes(model), -1, -1, 0))
     return assemble(model, tracked, y_end, status), stats
 
 
@@ -74,7 +74,7 @@ def _trajectory_chunk(lane_inputs, shared):
         traj = trajectory_from_states(model, ts, states, voltage, status)
         return mask_failed(traj, status)
 
-    assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
+    assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, 0, 0))
     return assemble(model, states, voltage, status), stats
 
 
@@ -96,7 +96,7 @@ def _crash_chunk(lane_inputs, shared):
         metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
         return mask_failed(metrics, status), status
 
-    assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, 0, 0))
+    assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, 0, 0))
     return assemble(model, states, voltage, status), stats
 
 
@@ -114,7 +114,7 @@ def _crash_and_peaks_chunk(lane_inputs, shared):
         metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
         return peaks_from_tracking(model, tracked, y_end, status), mask_failed(metrics, status)
 
-    assemble = jax.vmap(lane, in_axes=(_model_axes(model), -1, -1, -1, 0, 0))
+    assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, -1, -1, 0, 0))
     return assemble(model, states, tracked, y_end, voltage, status), stats
 
 

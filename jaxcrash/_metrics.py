@@ -3,7 +3,7 @@
 The observables tracked along the solve are, in this order: x1..x4 [m], deceleration of M1..M4
 [m/s^2], +F and -F of every stage of the model [N] (so that the peak of |F| is the larger of the
 two), and, for the proposed model, the paper's MR energy [J]. `jaxcrash._tracking` locates their
-maxima inside the solver steps; this module names and packages them.
+maxima inside the solver steps (into a `TrackedMaxima`); this module names and packages them.
 """
 
 from __future__ import annotations
@@ -25,6 +25,27 @@ STATUS_MESSAGES = {
     STATUS_SOLVER_FAILED: "the solver failed (step size collapsed or a nonlinear solve diverged)",
     STATUS_NON_FINITE: "the solution became non-finite",
 }
+
+
+# The cubics a peak is located on inside a step (`jaxcrash._tracking`).
+INTERPOLATIONS = ("hermite", "dense")
+
+
+class TrackedMaxima(eqx.Module):
+    """State of the running maxima of the observables (`jaxcrash._tracking.PeakTracking`).
+
+    - `previous`, `previous_rate`: observables q and dq/dt at the end of the last accepted step
+      (with `interpolation="dense"`, dq/dt of the last step's cubic; not used again).
+    - `value`, `time`: largest q over [t0, t] and when it occurred [s].
+    - `invariant_start`: the invariant at t0; `invariant_drift`: largest |I(t) - I(t0)|.
+    """
+
+    previous: jax.Array
+    previous_rate: jax.Array
+    value: jax.Array
+    time: jax.Array
+    invariant_start: jax.Array
+    invariant_drift: jax.Array
 
 
 STAGE_ORDER = ProposedModel.stage_names  # every stage; the base model has the first only

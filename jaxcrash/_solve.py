@@ -18,52 +18,34 @@ its own step sizes.
 
 Failures never raise inside the solve: each lane gets a status code
 (`jaxcrash._metrics.STATUS_MESSAGES`) and the caller decides.
+
+This module holds the settings and cuts a batch into ensembles across the devices; the solve of
+one ensemble is in `jaxcrash._ensemble`, and the model's functions mapped over the lanes in
+`jaxcrash._lanes`. `jaxcrash._ensemble` imports diffrax (with optimistix and lineax, about a
+third of `import jaxcrash` otherwise), so it is imported only when an ensemble's solve is
+traced: a call whose compiled program is stored (`jaxcrash._program_store`) never needs it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import math
+from typing import TYPE_CHECKING
 
-import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
-from diffrax._root_finder import use_stepsize_tol  # private in diffrax 0.7; pinned <0.8
 from jax.sharding import Mesh, PartitionSpec
 
-from ._imex import LinearImplicitARK, SparsityPattern
-from ._metrics import (
-    STATUS_MAX_STEPS,
-    STATUS_NON_FINITE,
-    STATUS_OK,
-    STATUS_SOLVER_FAILED,
-    observables,
-    total_energy,
-)
+from . import _lanes
+from ._lanes import SMALL_ENSEMBLE, SMALL_ENSEMBLE_CPU_OPTIONS
+from ._metrics import INTERPOLATIONS
 from ._program_store import stored_call
-from ._tracking import INTERPOLATIONS, PeakTracking, TrackedMaxima, tracked_result
 
-SMALL_ENSEMBLE = 64  # lanes up to which an ensemble is compiled for a short compile
-
-# XLA options of the small ensembles' compilations on the CPU: XLA's older loop emitters and no
-# LLVM optimisation halve the compile of a one-lane solve (7.8 s -> 3.8 s cold, the bulk of a
-# cold `jaxcrash simulate`), for a run time within 15 % at up to 64 lanes
-# (`benchmarks/README.md`). Large ensembles keep XLA's defaults: they run about 8 % faster.
-SMALL_ENSEMBLE_CPU_OPTIONS = {
-    "xla_cpu_use_fusion_emitters": False,
-    "xla_backend_optimization_level": 0,
-}
-
-
-def _compile_options(devices) -> dict | None:
-    """XLA options of a small compilation on `devices`: `SMALL_ENSEMBLE_CPU_OPTIONS` on the
-    CPU, None (XLA's defaults) elsewhere."""
-    return SMALL_ENSEMBLE_CPU_OPTIONS if all(d.platform == "cpu" for d in devices) else None
+if TYPE_CHECKING:
+    import diffrax as dfx
 
 
 class SolverSettings(eqx.Module):
@@ -108,7 +90,8 @@ class SolverSettings(eqx.Module):
       control its reverse-mode derivatives of deceleration peaks are far less accurate (M4's
       with respect to M4's mass at 56 km/h, 2.5 V: 3.8e-2 relative error against 5.5e-4 for
       the default; `benchmarks/README.md`).
-    - `adjoint`: how gradients are taken (default: diffrax's recursive checkpointing).
+    - `adjoint`: how gradients are taken, a diffrax adjoint; None (default): diffrax's recursive
+      checkpointing (`diffrax.RecursiveCheckpointAdjoint()`).
     """
 
     solver: dfx.AbstractSolver | None = None
@@ -122,7 +105,7 @@ class SolverSettings(eqx.Module):
     chunk_size: int | None = eqx.field(static=True, default=None)
     deceleration_tolerance: float | None = eqx.field(static=True, default=10.0)
     peak_interpolation: str = eqx.field(static=True, default="hermite")
-    adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
+    adjoint: dfx.AbstractAdjoint | None = None
 
     def __check_init__(self):
         if self.chunk_size is not None and not (
@@ -141,228 +124,19 @@ class SolverSettings(eqx.Module):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} {value!r} is invalid: must be finite and > 0")
 
-    def controller(self, n_dynamic: int, step_ts=None, jump_ts=None) -> dfx.PIDController:
-        def norm(scaled_error):
-            return jnp.sqrt(jnp.max(jnp.mean(scaled_error[:n_dynamic] ** 2, axis=0)))
-
-        return dfx.PIDController(
-            rtol=self.rtol,
-            atol=self.atol,
-            pcoeff=self.pcoeff,
-            icoeff=self.icoeff,
-            norm=norm,
-            step_ts=step_ts,
-            jump_ts=jump_ts,
-        )
-
-    def resolved_solver(self, model, lanes: int) -> dfx.AbstractSolver:
-        """The solver for an ensemble of `lanes` lanes of `model`. A user-chosen implicit
-        diffrax solver gets its Newton tolerances set to the controller's (diffrax does that
-        itself only for an unwrapped solver, and the engine wraps it in `PeakTracking`)."""
-        if self.solver is not None:
-            solver = self.solver
-            if isinstance(solver, dfx.AbstractImplicitSolver):
-                finder = solver.root_finder
-                tols = {"rtol": self.rtol, "atol": self.atol, "norm": optx.rms_norm}
-                unset = [k for k in tols if getattr(finder, k) is use_stepsize_tol]
-                solver = eqx.tree_at(
-                    lambda s: [getattr(s.root_finder, k) for k in unset],
-                    solver,
-                    [tols[k] for k in unset],
-                )
-            return solver
-        # Small ensembles (single scenarios) are dominated by compile time, large ones by run
-        # time: loop over the stages and invert the implicit block densely, column by column
-        # in a loop, in the former; unroll the stages and use the sparse LU in the latter.
-        small = lanes <= SMALL_ENSEMBLE
-        return LinearImplicitARK(
-            jacobian_pattern(type(model), type(getattr(model, "control", None))),
-            method=self.method,
-            unroll_stages=not small,
-            dense_factor=small,
-            rate_tolerance=None if self.deceleration_tolerance is None else (self.rtol, self.atol),
-            rate_factor=self.deceleration_tolerance or 1.0,
-            rate_rows=(4, 5, 6, 7),  # the velocities: their rates are the decelerations
-        )
-
 
 DEFAULT_SETTINGS = SolverSettings()
-
-
-# ---- lanes ------------------------------------------------------------------------------------
-
-
-def _model_axes(model):
-    """vmap axes of the model's leaves: 0 for per-lane (N,) parameters, None for shared ones."""
-    return jax.tree.map(lambda leaf: 0 if eqx.is_array(leaf) and leaf.ndim == 1 else None, model)
-
-
-def over_lanes(fn):
-    """`fn(model, y, voltage)` of one lane, applied to an ensemble `y` (state, N), `voltage` (N,)
-    (outputs get the lane axis last)."""
-
-    def mapped(model, y, voltage):
-        return jax.vmap(fn, in_axes=(_model_axes(model), 1, 0), out_axes=-1)(model, y, voltage)
-
-    return mapped
-
-
-# The model's per-lane functions, each traced once per signature. A step evaluates them many
-# times (stages, Jacobian-vector products, observables at several points) and diffrax traces the
-# step twice; inline, every evaluation re-traces some hundred jnp operations. As nested `jit`s
-# each later call reuses the first trace, and XLA inlines the calls, so the compiled program
-# computes the same: this only shortens tracing, a large part of a one-scenario call's start-up.
-@eqx.filter_jit
-def _lane_vector_field(model, t, y, voltage):
-    return model.vector_field(t, y, voltage)
-
-
-@eqx.filter_jit
-def _lane_observables(model, y, voltage):
-    return jnp.unstack(observables(model, y, voltage))
-
-
-@eqx.filter_jit
-def _lane_energy(model, y):
-    return total_energy(model, y)
-
-
-def _vector_field(t, y, args):
-    model, voltage = args
-    return over_lanes(lambda m, yy, v: _lane_vector_field(m, t, yy, v))(model, y, voltage)
-
-
-def _observe(t, y, args):
-    model, voltage = args
-    # Rows stacked outside the lane map: (Q, N) in row-major order without a transpose.
-    rows = over_lanes(lambda m, yy, v: _lane_observables(m, yy, v))(model, y, voltage)
-    return jnp.stack(rows)
-
-
-def _energy(t, y, args):
-    model, voltage = args
-    return over_lanes(lambda m, yy, v: _lane_energy(m, yy))(model, y, voltage)
-
-
-@functools.cache
-def jacobian_pattern(model_class, control_class=type(None)) -> SparsityPattern:
-    """Structural non-zeros of the model's Jacobian of the dynamic state, and its columns that
-    do not depend on the state, from evaluations at random parameters and random states (exact
-    zeros there are structural; a column equal at every state, signs included, is constant).
-    `control_class`: the kind of voltage control of a semi-active model (it adds the state
-    dependences of its law)."""
-    rng = np.random.default_rng(0)
-    with jax.ensure_compile_time_eval():  # called while a solve is traced: build it concretely
-        model = (
-            model_class() if control_class is type(None) else model_class(control=control_class())
-        )
-    n = model.n_dynamic
-    voltage = 0.5 * sum(model.voltage_range or (0.0, 1.0))
-    arrays, static = eqx.partition(model, eqx.is_array)
-    arrays = jax.tree.map(  # on the host: eager JAX operations would each be compiled
-        lambda leaf: (
-            np.where(np.asarray(leaf) == 0, 1.0, np.asarray(leaf)) * rng.uniform(0.5, 2.0)
-            if eqx.is_inexact_array(leaf)
-            else np.asarray(leaf)
-        ),
-        arrays,
-    )
-    states = rng.normal(size=(8, model.state_size))
-
-    def jacobians(arrays, states):
-        m = eqx.combine(arrays, static)
-        t, v = jnp.zeros(()), jnp.asarray(voltage, float)  # the solve's signature: one trace
-        return jax.vmap(jax.jacfwd(lambda yy: _lane_vector_field(m, t, yy, v)))(states)
-
-    # Compiled explicitly and called on concrete arrays: it runs now, even while a solve is
-    # being traced, as one executable (traced under `ensure_compile_time_eval`, each of its
-    # operations on constants would be compiled and run on its own).
-    options = _compile_options(jax.devices()[:1])
-    compiled = jax.jit(jacobians, compiler_options=options).lower(arrays, states).compile()
-    jacs = np.asarray(compiled(arrays, states))[:, :n, :n]
-    constant = [j for j in range(n) if np.all(jacs[:, :, j] == jacs[0, :, j])]
-    return SparsityPattern.of(jacs[0], constant)
 
 
 # ---- one chunk --------------------------------------------------------------------------------
 
 
-def _status(solution: dfx.Solution, alive, *outputs) -> jax.Array:
-    """Per-lane status of an ensemble solve (lanes on the last axis of every output)."""
-    code = jnp.where(
-        solution.result == dfx.RESULTS.successful,
-        STATUS_OK,
-        jnp.where(
-            solution.result == dfx.RESULTS.max_steps_reached,
-            STATUS_MAX_STEPS,
-            STATUS_SOLVER_FAILED,
-        ),
-    )
-    finite = alive
-    for out in jax.tree.leaves(outputs):
-        finite = finite & jnp.all(jnp.isfinite(out.reshape(-1, out.shape[-1])), axis=0)
-    return jnp.where((code == STATUS_OK) & ~finite, STATUS_NON_FINITE, code)
-
-
-def _lane_alive(solver, solver_state, lanes):
-    """Lanes the default solver froze after a non-finite step are dead; others are alive."""
-    if isinstance(solver, PeakTracking):
-        solver, solver_state = solver.solver, solver_state[0]
-    if isinstance(solver, LinearImplicitARK):
-        return solver.lane_alive(solver_state)
-    return jnp.ones(lanes, dtype=bool)
-
-
-def _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preenergised, step_ts):
-    initial = over_lanes(lambda m, s, v: m.initial_state(s, v, preenergised))
-    y0 = initial(model, speed[None, :], voltage)
-    return dfx.diffeqsolve(
-        dfx.ODETerm(_vector_field),
-        solver,
-        t0=0.0,
-        t1=t_end,
-        dt0=settings.dt0,
-        y0=y0,
-        args=(model, voltage),
-        saveat=saveat,
-        stepsize_controller=settings.controller(model.n_dynamic, step_ts, model.jump_times),
-        max_steps=settings.max_steps,
-        adjoint=settings.adjoint,
-        throw=False,
-    )
-
-
-def _stats(solution: dfx.Solution, lanes: int) -> dict:
-    return {
-        key: jnp.broadcast_to(solution.stats[key], (lanes,))
-        for key in ("num_steps", "num_accepted_steps", "num_rejected_steps")
-    }
-
-
-def _tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts):
-    """The tracked ensemble solve of `chunk_peaks` (`ts` None: only the end is saved) and
-    `chunk_history_and_peaks` (the steps land on the times `ts`, which are saved): (saved
-    states, tracked maxima (Q, N), final states (state, N), status (N,), stats)."""
-    lanes = speed.shape[0]
-    inner = settings.resolved_solver(model, lanes)
-    solver = PeakTracking(
-        inner, observe=_observe, invariant=_energy, interpolation=settings.peak_interpolation
-    )
-    saveat = dfx.SaveAt(t1=ts is None, ts=ts, solver_state=True)
-    solution = _diffeqsolve(
-        model, speed, voltage, t_end, settings, saveat, solver, preenergised, ts
-    )
-    tracked: TrackedMaxima = tracked_result(solution)
-    y_end = solution.ys[-1]
-    alive = _lane_alive(solver, solution.solver_state, lanes)
-    status = _status(solution, alive, solution.ys, tracked.value)
-    return solution.ys, tracked, y_end, status, _stats(solution, lanes)
-
-
 def chunk_peaks(model, speed, voltage, t_end, settings, preenergised):
     """One chunk of N lanes: (tracked maxima (Q, N), final states (state, N), status (N,),
     stats)."""
-    return _tracked_solve(model, speed, voltage, t_end, settings, preenergised, None)[1:]
+    from ._ensemble import tracked_solve  # see the module doc
+
+    return tracked_solve(model, speed, voltage, t_end, settings, preenergised, None)[1:]
 
 
 def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
@@ -375,16 +149,9 @@ def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
     while storing every step for the backward pass made them exact: the checkpointed
     backward pass's recomputation of the forward steps does not follow the same steps. Without
     it they agree to 1e-7 (`tests/test_sensitivity.py`)."""
-    lanes = speed.shape[0]
-    solver = dataclasses.replace(settings, deceleration_tolerance=None).resolved_solver(
-        model, lanes
-    )
-    saveat = dfx.SaveAt(ts=ts, solver_state=True)
-    solution = _diffeqsolve(
-        model, speed, voltage, ts[-1], settings, saveat, solver, preenergised, ts
-    )
-    alive = _lane_alive(solver, solution.solver_state, lanes)
-    return solution.ys, _status(solution, alive, solution.ys), _stats(solution, lanes)
+    from ._ensemble import trajectory_solve  # see the module doc
+
+    return trajectory_solve(model, speed, voltage, ts, settings, preenergised)
 
 
 def chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised):
@@ -395,7 +162,9 @@ def chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised):
     `settings` (so not meant for reverse-mode gradients of the histories, see
     `chunk_trajectory`): one compilation where `chunk_peaks` and `chunk_trajectory` take
     two."""
-    return _tracked_solve(model, speed, voltage, ts[-1], settings, preenergised, ts)
+    from ._ensemble import tracked_solve  # see the module doc
+
+    return tracked_solve(model, speed, voltage, ts[-1], settings, preenergised, ts)
 
 
 # ---- chunks and devices -----------------------------------------------------------------------
@@ -442,7 +211,7 @@ def _ensemble_compile_options(size: int, devices, traced: bool) -> dict | None:
     """XLA options of an ensemble of `size` lanes on `devices`: the quick ones of small
     untraced ensembles on the CPU, else None (XLA's defaults; inside a trace the solve is
     compiled with the caller's computation, under its options)."""
-    return _compile_options(devices) if size <= SMALL_ENSEMBLE and not traced else None
+    return _lanes.compile_options(devices) if size <= SMALL_ENSEMBLE and not traced else None
 
 
 def _chunk_runner(size: int, devices, traced: bool):

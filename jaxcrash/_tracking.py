@@ -29,22 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-
-class TrackedMaxima(eqx.Module):
-    """State of the running maxima.
-
-    - `previous`, `previous_rate`: observables q and dq/dt at the end of the last accepted step
-      (with `interpolation="dense"`, dq/dt of the last step's cubic; not used again).
-    - `value`, `time`: largest q over [t0, t] and when it occurred [s].
-    - `invariant_start`: the invariant at t0; `invariant_drift`: largest |I(t) - I(t0)|.
-    """
-
-    previous: jax.Array
-    previous_rate: jax.Array
-    value: jax.Array
-    time: jax.Array
-    invariant_start: jax.Array
-    invariant_drift: jax.Array
+from ._metrics import INTERPOLATIONS, TrackedMaxima
 
 
 def _cubic(h, p0, d0, p1, d1):
@@ -108,7 +93,6 @@ def hermite_maximum(t0, t1, p0, d0, p1, d1, locate=hermite_location):
     return value, t0 + h * (s - jnp.where(interior, shift, 0.0))
 
 
-INTERPOLATIONS = ("hermite", "dense")
 ROW_BY_ROW_SIZE = 16_384  # observables x lanes from which maxima are located row by row
 
 

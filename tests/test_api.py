@@ -356,7 +356,7 @@ def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch)
     """Ensembles of up to `SMALL_ENSEMBLE` lanes are compiled with XLA's quick CPU options;
     those change the code XLA generates, not the arithmetic: the same ensemble compiled with
     XLA's defaults agrees to rounding."""
-    from jaxcrash import _solve
+    from jaxcrash import _lanes, _solve
 
     devices = jax.local_devices()[:1]
     quick = _solve.SMALL_ENSEMBLE_CPU_OPTIONS if devices[0].platform == "cpu" else None
@@ -367,7 +367,7 @@ def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch)
     model = jc.ProposedModel()
     speeds, volts = np.array([30.0, 80.0]) * KMH, np.array([0.5, 2.5])
     quick = jc.peaks(model, speeds, volts)
-    monkeypatch.setattr(_solve, "_compile_options", lambda devices: None)
+    monkeypatch.setattr(_lanes, "compile_options", lambda devices: None)
     default = jc.peaks(model, speeds, volts)
     # Rounding: about 1e-12 in the values, amplified in the times of flat maxima, in the
     # energy residual and in the net MR work (both differences of rounded energies: the net

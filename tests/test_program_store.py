@@ -186,17 +186,20 @@ def _twice_in_new_processes(script: str, store_in):
 
 def test_a_new_process_reuses_the_program_without_tracing(store_in):
     """A second process loads the stored executable (no trace of the solve, no compilation)
-    and gives the first process's answer."""
+    and gives the first process's answer. It never imports diffrax: `import jaxcrash` leaves
+    it until a solve is traced (`jaxcrash._solve`), and the first process needs it for that."""
     script = (
-        "import json, jaxcrash as jc; from jaxcrash import _program_store as s; "
+        "import json, sys, jaxcrash as jc; from jaxcrash import _program_store as s; "
+        "imported = 'diffrax' in sys.modules; "
         "p = jc.peaks(jc.ProposedModel(), 56 / 3.6, 2.5); "
-        "print(json.dumps({'counts': dict(s.counts), "
-        "'peak': p.deceleration_ms2.tolist(), 'mr': float(p.force_N['mr'])}))"
+        "print(json.dumps({'counts': dict(s.counts), 'peak': p.deceleration_ms2.tolist(), "
+        "'mr': float(p.force_N['mr']), 'diffrax': [imported, 'diffrax' in sys.modules]}))"
     )
     runs = [json.loads(run.stdout) for run in _twice_in_new_processes(script, store_in)]
     assert runs[0]["counts"] == {"exported": 1}
     assert runs[1]["counts"] == {"executable": 1}
     assert runs[1]["peak"] == runs[0]["peak"] and runs[1]["mr"] == runs[0]["mr"]
+    assert runs[0]["diffrax"] == [False, True] and runs[1]["diffrax"] == [False, False]
 
 
 def test_a_stored_executable_with_lapack_calls_runs_in_a_new_process(store_in):

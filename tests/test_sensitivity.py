@@ -121,7 +121,7 @@ def test_reverse_mode_stacks_the_state_cotangents_instead_of_padding_them(model)
     import jax
     import jax.numpy as jnp
 
-    from jaxcrash import _solve
+    from jaxcrash import _lanes
 
     lanes = 3
     y = jnp.ones((model.state_size, lanes))
@@ -129,8 +129,7 @@ def test_reverse_mode_stacks_the_state_cotangents_instead_of_padding_them(model)
 
     def total(y):
         return sum(
-            jnp.sum(f(0.0, y, args))
-            for f in (_solve._vector_field, _solve._observe, _solve._energy)
+            jnp.sum(f(0.0, y, args)) for f in (_lanes.vector_field, _lanes.observe, _lanes.energy)
         )
 
     text = str(jax.make_jaxpr(jax.grad(total))(y))

@@ -69,3 +69,13 @@ def test_four_point_cubic_slopes_reproduce_a_cubic():
 def test_unknown_interpolation_is_rejected():
     with pytest.raises(ValueError, match="interpolation 'quintic' is invalid"):
         PeakTracking(dfx.Tsit5(), observe=None, invariant=None, interpolation="quintic")
+
+
+def test_the_package_exports_the_tracker_on_first_use():
+    """`jaxcrash.PeakTracking` is imported when first asked for (it imports diffrax); any
+    other unknown name is an AttributeError."""
+    import jaxcrash
+
+    assert jaxcrash.PeakTracking is PeakTracking
+    with pytest.raises(AttributeError, match="no attribute 'PeakTrackers'"):
+        jaxcrash.PeakTrackers  # noqa: B018
