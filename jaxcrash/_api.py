@@ -128,7 +128,10 @@ def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
     result = run_in_chunks(chunk_fn, lane_inputs, shared, lanes, settings, (speed, voltage))
     if not shape:
         result = jax.tree.map(lambda leaf: leaf[0], result)
-    return result
+    # Host results onto the device without an operation to compile (`jnp.asarray` of a NumPy
+    # array compiles one per dtype, as indexing a device array does per shape: ~10 ms each).
+    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(result))
+    return result if traced else jax.device_put(result)
 
 
 def _check_n_points(n_points) -> None:

@@ -285,7 +285,7 @@ def run_in_chunks(
 ):
     """Evaluate `chunk_fn(lane_inputs, shared)` over `lanes` lanes in ensembles of
     `chunk_layout(...)` lanes and return its outputs (lane axis first on every leaf), in the
-    order of the lanes.
+    order of the lanes: NumPy arrays on the host outside a trace, traced arrays inside one.
 
     Every array leaf of `lane_inputs` has the lane axis first; `shared` holds what all lanes
     share. The last ensemble is padded with copies of its last lane (a copy changes neither
@@ -346,7 +346,7 @@ def run_in_chunks(
             write(*pending)
         pending = piece
     write(*pending)
-    return jax.tree.map(jnp.asarray, results)
+    return results
 
 
 def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devices, traced):
