@@ -10,8 +10,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import logging
 import math
+import os
 import sys
+import threading
 
 G = 9.80665  # standard gravity [m/s^2], for decelerations shown in g
 KMH = 1.0 / 3.6  # m/s per km/h
@@ -536,5 +539,24 @@ def main(argv: list[str] | None = None) -> int:
         raise
 
 
+def run() -> None:
+    """The `jaxcrash` command: `main()`, then exit without tearing the interpreter down.
+
+    Tearing it down once JAX has run takes 0.3-0.4 s on a 2-core machine (a bare `import jax`
+    and one operation: 1.2 s to exit against 0.85 s), a seventh of a cached `jaxcrash simulate`;
+    clearing JAX's caches and backends first does not shorten it. Every file a command writes
+    is closed when it returns, so once the output streams and logging are flushed, nothing is
+    lost by ending the process at once. Where another Python thread is still running, or the
+    command ended by an exception (help, an unexpected error), the exit is the usual one."""
+    code = main()
+    others = [t for t in threading.enumerate() if t is not threading.main_thread()]
+    if any(not t.daemon for t in others):
+        sys.exit(code)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

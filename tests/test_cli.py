@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
 
@@ -85,6 +86,24 @@ def test_unwritable_output_is_a_clean_error(tmp_path, capsys):
 
 def _run(*args):
     return subprocess.run([sys.executable, "-m", "jaxcrash.cli", *args], capture_output=True, text=True)
+
+
+def test_console_script_output_is_complete_after_its_prompt_exit(tmp_path):
+    """The command ends its process without the interpreter's teardown (`jaxcrash.cli.run`):
+    its piped, block-buffered output and the files it wrote must still be complete."""
+    csv_path = tmp_path / "h.csv"
+    args = ["simulate", "--speed-kmh", "35", "--n-points", "41", "--csv", str(csv_path)]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # buffered, as usual
+    result = subprocess.run(
+        [sys.executable, "-m", "jaxcrash.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1].startswith("energy-balance residual:")
+    assert len(list(csv.DictReader(csv_path.open()))) == 41
 
 
 def test_console_script_bad_input_has_no_traceback():
