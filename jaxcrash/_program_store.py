@@ -258,7 +258,11 @@ def _prepare_custom_calls() -> None:
 
 
 def _custom_calls(exported) -> list[str]:
-    """The targets of a program's custom calls."""
+    """The targets of a program's custom calls. Its bytecode names every kind of operation it
+    holds, so a program without the words "custom_call" there has none, and its module is not
+    printed as text to look for them (0.2-0.25 s for a one-scenario solve)."""
+    if b"custom_call" not in exported.mlir_module_serialized:
+        return []
     return sorted(set(_CUSTOM_CALL.findall(exported.mlir_module())))
 
 

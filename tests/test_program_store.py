@@ -145,6 +145,8 @@ def test_executables_with_custom_calls_a_new_process_cannot_prepare_are_not_stor
     solve = jax.export.export(jax.jit(jax.numpy.linalg.solve))(a, b)
     targets = store._custom_calls(solve)
     assert targets and all(t.startswith("lapack_") for t in targets)
+    plain = jax.export.export(jax.jit(lambda x: jax.numpy.sin(x) @ x))(a)
+    assert store._custom_calls(plain) == []
     assert store._storable(targets) and store._storable([])
     assert not store._storable(["some_kernel_ffi"])
     assert not store._storable([*targets, "other"])
