@@ -199,8 +199,8 @@ def trajectory_solve(model, speed, voltage, ts, settings, preenergised):
     """The untracked ensemble solve of `jaxcrash._solve.chunk_trajectory`, without the
     deceleration error control: (states (T, state, N) at times `ts`, status (N,), stats)."""
     lanes = speed.shape[0]
-    untracked = dataclasses.replace(settings, deceleration_tolerance=None)
-    solver = resolved_solver(untracked, model, lanes)
+    without_rate_control = dataclasses.replace(settings, deceleration_tolerance=None)
+    solver = resolved_solver(without_rate_control, model, lanes)
     saveat = dfx.SaveAt(ts=ts, solver_state=True)
     solution = _diffeqsolve(
         model, speed, voltage, ts[-1], settings, saveat, solver, preenergised, ts
