@@ -290,8 +290,10 @@ def run_in_chunks(
     Every array leaf of `lane_inputs` has the lane axis first; `shared` holds what all lanes
     share. The last ensemble is padded with copies of its last lane (a copy changes neither
     the step sizes nor the results), so every ensemble has the same shape and compiles once.
-    With several local devices, each device integrates one ensemble at a time; a traced call
-    (inside `jax.jit`, `jax.grad`, ...) uses one device.
+    With several local devices, each device integrates one ensemble at a time, and a last
+    group with fewer ensembles than devices repeats its last ensemble on the others, so that
+    every group runs the same program; a traced call (inside `jax.jit`, `jax.grad`, ...) uses
+    one device.
 
     With automatic ensembles (`settings.chunk_size` None) and more than one of them, the lanes
     are first sorted by `sort_keys` ((lanes,) arrays, the last one first): lanes of one
@@ -357,8 +359,13 @@ def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devi
     starts = list(range(0, lanes, size))
     for first in range(0, len(starts), len(devices)):
         group = starts[first : first + len(devices)]
+        # A last group short of ensembles repeats its last one on the idle devices: the
+        # group's program is then the one already compiled for every device, where fewer
+        # devices would compile another (seconds, against one ensemble's run on a core that
+        # would otherwise wait).
+        padded = group + group[-1:] * (len(devices) - len(group))
         index = np.concatenate(
-            [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in group]
+            [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in padded]
         )
         whole = len(index) == lanes and np.array_equal(index, np.arange(lanes))
         chunk = (
@@ -367,7 +374,7 @@ def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devi
             else jax.tree.map(lambda x: x[index] if eqx.is_array(x) else x, lane_inputs)  # noqa: B023
         )
         run = _chunk_runner(size, devices, traced)
-        out = run(chunk_fn, devices[: len(group)], chunk, shared)
+        out = run(chunk_fn, devices, chunk, shared)
         keep = np.concatenate(
             [np.arange(k * size, k * size + min(size, lanes - a)) for k, a in enumerate(group)]
         )

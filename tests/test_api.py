@@ -352,6 +352,40 @@ def test_ensembles_are_independent_and_padding_changes_nothing():
         _close(got_times, exp_times, rtol=1e-6)
 
 
+def test_a_short_last_group_of_ensembles_runs_on_every_device(monkeypatch):
+    """Where the last group of ensembles has fewer than there are devices, its last ensemble is
+    repeated on the idle devices: every group runs the program compiled for all of them
+    (fewer devices would compile another), and the repeats are left out of the results."""
+    from jaxcrash import _solve
+
+    n = len(jax.local_devices())
+    if n < 2:
+        pytest.skip("needs several host devices (the suite asks for one per core)")
+    runs = []
+    make_runner = _solve._chunk_runner
+
+    def recording_runner(size, devices, traced):
+        run = make_runner(size, devices, traced)
+
+        def recorded(chunk_fn, run_devices, lane_inputs, shared):
+            runs.append((len(run_devices), lane_inputs[1].shape[0]))  # devices, lanes
+            return run(chunk_fn, run_devices, lane_inputs, shared)
+
+        return recorded
+
+    monkeypatch.setattr(_solve, "_chunk_runner", recording_runner)
+    model = jc.ProposedModel()
+    speeds = np.linspace(25.0, 90.0, n + 1) * KMH  # n + 1 one-lane ensembles: a group of 1 last
+    batch = jc.peaks(model, speeds, 2.5, settings=jc.SolverSettings(chunk_size=1))
+    assert runs == [(n, n), (n, n)]
+    assert batch.deceleration_ms2.shape == (n + 1, 4)
+    for i in (0, n):  # a lane of the full group and the lane of the short one
+        one = jc.peaks(model, speeds[i], 2.5)
+        # a one-lane ensemble either way; compiled differently, so equal to rounding
+        np.testing.assert_allclose(batch.deceleration_ms2[i], one.deceleration_ms2, rtol=1e-9)
+        np.testing.assert_allclose(batch.displacement_m[i], one.displacement_m, rtol=1e-9)
+
+
 def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch):
     """Ensembles of up to `SMALL_ENSEMBLE` lanes are compiled with XLA's quick CPU options;
     those change the code XLA generates, not the arithmetic: the same ensemble compiled with
