@@ -39,11 +39,20 @@ cache lookup. Two things make that safe:
   process lowers one, so a process that loads an executable fills it in first; without it the
   call crashes the process. Executables with any other custom call are not stored.
 
+**Shipped programs.** The package comes with the stored programs of `jaxcrash simulate`'s
+solve for each model at its default settings (`jaxcrash/programs`, made by
+`python -m jaxcrash._shipped_programs`), so that the first run on a new machine, with an empty
+cache folder, skips tracing too (about 2.5 s of a 7.5 s start on a 2-core machine) and
+only compiles. They are keyed as any stored program, so they serve only the package's own sources
+with the library versions they were made with (`jaxcrash/programs/VERSIONS`); with other
+versions, or other settings, the first run traces as before. A shipped program that is used is
+copied into the user's store; one that does not load is passed over, never removed.
+
 **Safety.** A stored program is StableHLO, with no machine code; an executable is for one
 machine kind and one jaxlib. Files are written to a temporary name and then renamed into place.
 An executable's bytes carry their SHA-256, checked before they reach XLA. A file that does not
 load is removed, and the call is exported or compiled again. `JAXCRASH_CACHE=0` turns the
-store off along with the compilation cache. The files are loaded with `pickle`, as JAX's own
+store off, shipped programs included, along with the compilation cache. The files are loaded with `pickle`, as JAX's own
 cache does with compiled code, so the cache folder must be the user's own.
 """
 
@@ -84,11 +93,15 @@ _TRACE_CONFIG = (
     "jax_numpy_rank_promotion",
 )
 
+# Programs that come with the package (see the module doc); `jaxcrash._shipped_programs`
+# makes them.
+SHIPPED_DIR = Path(__file__).resolve().parent / "programs"
 log = logging.getLogger(__name__)
 _compiled: collections.OrderedDict = collections.OrderedDict()
 _failed: set[str] = set()  # keys whose export or load failed in this process
 _keys: dict = {}  # the keys of the calls seen in this process (`_memo_key`)
-# "exported", "loaded" (a program), "executable" (loaded), "reused", "unkeyed", "failed"
+# "exported", "loaded" (a program), "shipped" (a program that came with the package),
+# "executable" (loaded), "reused", "unkeyed", "failed"
 counts = collections.Counter()
 
 
@@ -204,9 +217,9 @@ def _write(path: Path, payload: bytes) -> None:
         raise
 
 
-def _read(path: Path, load):
+def _read(path: Path, load, remove: bool = True):
     """`load(payload)` of a stored file, or None where there is none or it does not load (then
-    it is removed)."""
+    it is removed, unless `remove` is false: a shipped program)."""
     try:
         payload = pickle.loads(path.read_bytes())
         if payload.get("format") != FORMAT:
@@ -216,7 +229,8 @@ def _read(path: Path, load):
         return None
     except Exception as error:  # noqa: BLE001  (a damaged or foreign file: make it again)
         log.warning("jaxcrash: stored program %s does not load (%s); making it again", path, error)
-        path.unlink(missing_ok=True)
+        if remove:
+            path.unlink(missing_ok=True)
         return None
 
 
@@ -357,6 +371,11 @@ def _program(key, fn, device, arrays, static, compiler_options, folder: Path):
     else:
         path = folder / f"{key}.jaxprogram"
         found = _read(path, _load_program)
+        if found is None and (shipped := SHIPPED_DIR / path.name).exists():
+            found = _read(shipped, _load_program, remove=False)
+            if found is not None:  # the user's store keeps its own copy, as of any program
+                _store(path, shipped.read_bytes())
+                counts["shipped"] += 1
         if found is None:
             exported, skeleton = _export(fn, arrays, static)
             _store(path, _program_payload(exported, skeleton))

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 
 import jax
 import numpy as np
@@ -18,8 +19,8 @@ KMH = 1 / 3.6
 
 @pytest.fixture
 def store_in(tmp_path, monkeypatch):
-    """An empty store in `tmp_path`, with nothing compiled in memory, fresh counts and an
-    empty XLA compilation cache beside it (as a first run has: an executable is stored only
+    """An empty store in `tmp_path`, with nothing compiled in memory, fresh counts, no shipped
+    programs (`tmp_path / "shipped"`) and an empty XLA compilation cache beside it (as a first run has: an executable is stored only
     where XLA compiled it, not where it came from that cache)."""
     from jax.experimental.compilation_cache import compilation_cache
 
@@ -27,6 +28,7 @@ def store_in(tmp_path, monkeypatch):
     monkeypatch.setattr(store, "_compiled", type(store._compiled)())
     monkeypatch.setattr(store, "counts", type(store.counts)())
     monkeypatch.setattr(store, "_failed", set())
+    monkeypatch.setattr(store, "SHIPPED_DIR", tmp_path / "shipped")  # none, unless a test adds
     previous = jax.config.jax_compilation_cache_dir
     compilation_cache.reset_cache()
     jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
@@ -234,3 +236,63 @@ def test_a_call_that_cannot_be_exported_runs_unstored_and_is_not_retried(store_i
         out = store.stored_call(_doubled_on_the_host, jax.devices()[0], (x,))
         np.testing.assert_array_equal(out, 2.0 * np.arange(3.0))
     assert store.counts["failed"] == 1 and not _programs(store_in)
+
+
+def test_a_shipped_program_serves_a_first_run_and_is_copied_to_the_store(store_in, caplog):
+    """A program that came with the package serves a call the user's store has not seen, with
+    the exported program's results, and the store keeps its own copy. A damaged shipped
+    program is passed over (the call is exported again), and never removed."""
+    model = jc.ProposedModel()
+    expected = jc.peaks(model, 56 * KMH, 2.5)
+    (program,) = _programs(store_in)
+    shipped = store.SHIPPED_DIR
+    shipped.mkdir()
+    program.rename(shipped / program.name)
+    for path in _executables(store_in):
+        path.unlink()
+    store._compiled.clear()
+    _same(jc.peaks(model, 56 * KMH, 2.5), expected)
+    assert store.counts["shipped"] == 1 and store.counts["exported"] == 1
+    assert [p.read_bytes() for p in _programs(store_in)] == [(shipped / program.name).read_bytes()]
+
+    (shipped / program.name).write_bytes(b"not a program")
+    program.unlink()
+    for path in _executables(store_in):
+        path.unlink()
+    store._compiled.clear()
+    with caplog.at_level("WARNING", logger=store.__name__):
+        _same(jc.peaks(model, 56 * KMH, 2.5), expected)
+    assert "does not load" in caplog.text
+    assert store.counts["exported"] == 2 and store.counts["shipped"] == 1
+    assert (shipped / program.name).read_bytes() == b"not a program"
+
+
+def test_the_shipped_programs_are_current():
+    """Each of the package's shipped calls (`jaxcrash._shipped_programs.CALLS`), run as a
+    command with an empty cache, finds its program shipped: the programs were made from these
+    sources. After a change to the package, run `python -m jaxcrash._shipped_programs`."""
+    from jaxcrash import _shipped_programs as shipped
+
+    made_with, installed = shipped.shipped_versions(), shipped.library_versions()
+    if made_with and made_with != installed:
+        pytest.skip(f"shipped programs made with {made_with}, installed {installed}")
+    script = (
+        "import json, sys; from jaxcrash import cli, _program_store as s; "
+        "code = cli.main(sys.argv[1:]); print(json.dumps({'code': code, 'counts': s.counts}))"
+    )
+    for call in shipped.CALLS:
+        with tempfile.TemporaryDirectory() as cache:
+            run = subprocess.run(
+                [sys.executable, "-c", script, *call],
+                env=dict(os.environ, JAXCRASH_CACHE=cache),
+                capture_output=True,
+                text=True,
+                check=False,
+            )
+        assert run.returncode == 0, run.stderr[-2000:]
+        result = json.loads(run.stdout.splitlines()[-1])
+        assert result["code"] == 0
+        assert result["counts"] == {"shipped": 1, "loaded": 1}, (
+            f"`jaxcrash {' '.join(call)}` found no current shipped program "
+            f"({result['counts']}): run `python -m jaxcrash._shipped_programs`"
+        )
