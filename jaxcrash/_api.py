@@ -36,6 +36,7 @@ from ._models import AbstractCrashModel
 from ._solve import (
     DEFAULT_SETTINGS,
     SolverSettings,
+    StagedChunk,
     chunk_history_and_peaks,
     chunk_peaks,
     chunk_trajectory,
@@ -84,13 +85,25 @@ def _lane_crash_metrics(model, ts, states, voltage, windows) -> CrashMetrics:
     return crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
 
 
-def _crash_chunk(lane_inputs, shared):
+def _grid_inputs(lane_inputs, shared):
+    """(model, speed, voltage, grid times, window sizes, settings, preenergised) of a chunk
+    of a crash-metrics solve."""
     (lane_model, speed, voltage), (shared_model, (ts, windows), settings, preenergised) = (
         lane_inputs,
         shared,
     )
     model = eqx.combine(lane_model, shared_model)
-    states, status, stats = chunk_trajectory(model, speed, voltage, ts, settings, preenergised)
+    return model, speed, voltage, ts, windows, settings, preenergised
+
+
+def _crash_solve(lane_inputs, shared):
+    model, speed, voltage, ts, _, settings, preenergised = _grid_inputs(lane_inputs, shared)
+    return chunk_trajectory(model, speed, voltage, ts, settings, preenergised)
+
+
+def _crash_metrics_of(lane_inputs, shared, solved):
+    model, _, voltage, ts, windows, _, _ = _grid_inputs(lane_inputs, shared)
+    states, status, stats = solved
 
     def lane(model, states, voltage, status):
         metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
@@ -100,15 +113,14 @@ def _crash_chunk(lane_inputs, shared):
     return assemble(model, states, voltage, status), stats
 
 
-def _crash_and_peaks_chunk(lane_inputs, shared):
-    (lane_model, speed, voltage), (shared_model, (ts, windows), settings, preenergised) = (
-        lane_inputs,
-        shared,
-    )
-    model = eqx.combine(lane_model, shared_model)
-    states, tracked, y_end, status, stats = chunk_history_and_peaks(
-        model, speed, voltage, ts, settings, preenergised
-    )
+def _crash_and_peaks_solve(lane_inputs, shared):
+    model, speed, voltage, ts, _, settings, preenergised = _grid_inputs(lane_inputs, shared)
+    return chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised)
+
+
+def _crash_and_peaks_of(lane_inputs, shared, solved):
+    model, _, voltage, ts, windows, _, _ = _grid_inputs(lane_inputs, shared)
+    states, tracked, y_end, status, stats = solved
 
     def lane(model, states, tracked, y_end, voltage, status):
         metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
@@ -116,6 +128,11 @@ def _crash_and_peaks_chunk(lane_inputs, shared):
 
     assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, -1, -1, 0, 0))
     return assemble(model, states, tracked, y_end, voltage, status), stats
+
+
+# The solve and the metrics compile at once (see `StagedChunk`).
+_crash_chunk = StagedChunk(_crash_solve, _crash_metrics_of)
+_crash_and_peaks_chunk = StagedChunk(_crash_and_peaks_solve, _crash_and_peaks_of)
 
 
 def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):

@@ -39,6 +39,14 @@ cache lookup. Two things make that safe:
   process lowers one, so a process that loads an executable fills it in first; without it the
   call crashes the process. Executables with any other custom call are not stored.
 
+**Stages compiled together.** XLA compiles one program on one core, and releases the GIL
+while it does. A call made of stages that run one after the other (`stored_stages`; the
+engine's `StagedChunk`: a solve, then what is computed from its outputs) is stored as one
+program per stage, each found or exported from the previous stage's output types, and those
+that need compiling are compiled at once, one thread each. A one-scenario
+`peaks_and_crash_metrics` (what `jaxcrash simulate` prints) compiles its solve in about 2 s and
+its metrics in 0.5 s on a 2-core machine, against 2.6-2.8 s as one program.
+
 **Shipped programs.** The package comes with the stored programs of `jaxcrash simulate`'s
 solve for each model at its default settings (`jaxcrash/programs`, made by
 `python -m jaxcrash._shipped_programs`), so that the first run on a new machine, with an empty
@@ -59,6 +67,7 @@ cache does with compiled code, so the cache folder must be the user's own.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import contextlib
 import functools
 import hashlib
@@ -70,6 +79,7 @@ import re
 import tempfile
 import zlib
 from pathlib import Path
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -328,21 +338,30 @@ def _without_compilation_cache():
         jax.config.update("jax_enable_compilation_cache", enabled)
 
 
-def _compile(exported, leaves, compiler_options, fresh: bool):
-    """(compiled program, whether XLA compiled it now). `fresh`: compile without JAX's
-    persistent compilation cache, for an executable to be stored. Only fresh code is whole: an
-    executable loaded from that cache and serialized again fails when run ("Function ... not
-    found"); a cache hit is therefore detected and such code never stored."""
+def _compile(programs, compiler_options, fresh: bool):
+    """[compiled program] of [(Exported, input leaves or their ShapeDtypeStructs)], and whether
+    XLA compiled them all now. Several are compiled at once, one thread each: XLA releases
+    the GIL and compiles one program on one core. `fresh`: compile without JAX's persistent
+    compilation cache, for executables to be stored. Only fresh code is whole: an executable
+    loaded from that cache and serialized again fails when run ("Function ... not found"); a
+    cache hit is therefore detected and such code never stored."""
     hits = []
 
     def listen(event, **_):
         if event == _CACHE_HIT:
             hits.append(event)
 
+    def compile_one(exported, leaves):
+        return jax.jit(exported.call).lower(*leaves).compile(compiler_options)
+
     jax.monitoring.register_event_listener(listen)
     try:
         with _without_compilation_cache() if fresh else contextlib.nullcontext():
-            compiled = jax.jit(exported.call).lower(*leaves).compile(compiler_options)
+            if len(programs) == 1:
+                compiled = [compile_one(*programs[0])]
+            else:
+                with concurrent.futures.ThreadPoolExecutor(len(programs)) as pool:
+                    compiled = list(pool.map(lambda program: compile_one(*program), programs))
     finally:
         jax.monitoring.unregister_event_listener(listen)
     return compiled, not hits
@@ -355,10 +374,19 @@ def _store(path: Path, payload: bytes) -> None:
         log.info("jaxcrash: cannot store %s (%s)", path, error)
 
 
-def _program(key, fn, device, arrays, static, compiler_options, folder: Path):
-    """The compiled program of a call and its output structure: from this process's memory,
-    from the stored executable, or compiled from the stored program or one exported now (and
-    both stored)."""
+class _Pending(NamedTuple):
+    """A call whose program is at hand (stored, shipped or exported now) but not compiled."""
+
+    slot: tuple
+    exported: jax.export.Exported
+    skeleton: object
+    executable_path: Path
+
+
+def _lookup(key, fn, device, arrays, static, compiler_options, folder: Path):
+    """A call's compiled program and output structure, from this process's memory or the
+    stored executable; else a `_Pending` with its program, from the store, the shipped
+    programs or exported now (and stored)."""
     slot = (key, repr(sorted((compiler_options or {}).items())))
     if slot in _compiled:
         _compiled.move_to_end(slot)
@@ -368,35 +396,78 @@ def _program(key, fn, device, arrays, static, compiler_options, folder: Path):
     entry = _read(executable_path, functools.partial(_load_executable, device=device))
     if entry is not None:
         counts["executable"] += 1
+        _remember(slot, entry)
+        return entry
+    path = folder / f"{key}.jaxprogram"
+    found = _read(path, _load_program)
+    if found is None and (shipped := SHIPPED_DIR / path.name).exists():
+        found = _read(shipped, _load_program, remove=False)
+        if found is not None:  # the user's store keeps its own copy, as of any program
+            _store(path, shipped.read_bytes())
+            counts["shipped"] += 1
+    if found is None:
+        exported, skeleton = _export(fn, arrays, static)
+        _store(path, _program_payload(exported, skeleton))
+        counts["exported"] += 1
     else:
-        path = folder / f"{key}.jaxprogram"
-        found = _read(path, _load_program)
-        if found is None and (shipped := SHIPPED_DIR / path.name).exists():
-            found = _read(shipped, _load_program, remove=False)
-            if found is not None:  # the user's store keeps its own copy, as of any program
-                _store(path, shipped.read_bytes())
-                counts["shipped"] += 1
-        if found is None:
-            exported, skeleton = _export(fn, arrays, static)
-            _store(path, _program_payload(exported, skeleton))
-            counts["exported"] += 1
-        else:
-            exported, skeleton = found
-            counts["loaded"] += 1
-        targets = _custom_calls(exported)
-        storable = _storable(targets)
-        leaves = jax.tree.leaves(arrays)
-        compiled, fresh = _compile(exported, leaves, compiler_options, fresh=storable)
-        try:
-            if storable and fresh:
-                _store(executable_path, _executable_payload(compiled, targets, skeleton))
-        except Exception as error:  # noqa: BLE001  (not serializable: the program still serves)
-            log.info("jaxcrash: executable not stored (%s: %s)", type(error).__name__, error)
-        entry = (compiled, jax.tree.structure(skeleton))
+        exported, skeleton = found
+        counts["loaded"] += 1
+    return _Pending(slot, exported, skeleton, executable_path)
+
+
+def _remember(slot, entry) -> None:
     _compiled[slot] = entry
     while len(_compiled) > MEMORY_SLOTS:
         _compiled.popitem(last=False)
-    return entry
+
+
+def _compile_pending(pending: list, leaves: list, compiler_options) -> list:
+    """Compile the `_Pending` calls together (inputs `leaves`, one list each), store the
+    executables that can be, and return their (compiled program, output structure)."""
+    targets = [_custom_calls(p.exported) for p in pending]
+    storable = all(map(_storable, targets))
+    programs = [(p.exported, x) for p, x in zip(pending, leaves, strict=True)]
+    compiled, fresh = _compile(programs, compiler_options, fresh=storable)
+    entries = []
+    for p, code, calls in zip(pending, compiled, targets, strict=True):
+        try:
+            if storable and fresh:
+                _store(p.executable_path, _executable_payload(code, calls, p.skeleton))
+        except Exception as error:  # noqa: BLE001  (not serializable: the program still serves)
+            log.info("jaxcrash: executable not stored (%s: %s)", type(error).__name__, error)
+        entry = (code, jax.tree.structure(p.skeleton))
+        _remember(p.slot, entry)
+        entries.append(entry)
+    return entries
+
+
+def _output_spec(found) -> object:
+    """The outputs of a call as ShapeDtypeStructs, without running it: from its program's
+    output types (`_Pending`) or its compiled program's. None is weakly typed: a compiled
+    program's description of its outputs drops the weak types its program's output types
+    keep, and the next stage's key must be the same either way. (Its program then treats a
+    weakly typed input as strongly typed, which changes nothing for the engine's stages: the
+    weak ones are integer status codes and step counts, only compared.)"""
+    if isinstance(found, _Pending):
+        avals, tree = found.exported.out_avals, jax.tree.structure(found.skeleton)
+    else:
+        compiled, tree = found
+        avals = jax.tree.leaves(compiled.out_info)
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in avals]
+    return jax.tree.unflatten(tree, specs)
+
+
+def _is_input(leaf) -> bool:
+    """An array input of a call, or a stand-in for one (the outputs of an earlier stage)."""
+    return eqx.is_array(leaf) or isinstance(leaf, jax.ShapeDtypeStruct)
+
+
+def _usable(device) -> Path | None:
+    """The store folder where a call on `device` can go through it, else None."""
+    folder = store_dir()
+    if folder is None or jax.config.jax_disable_jit or device != jax.devices()[0]:
+        return None
+    return folder
 
 
 def stored_call(fn, device, args, compiler_options=None, fallback=None):
@@ -406,21 +477,49 @@ def stored_call(fn, device, args, compiler_options=None, fallback=None):
     (caching off, jit disabled, a device other than the default one, inputs without a stable
     key), or exporting it fails, `fallback(*args)` runs instead (default: `fn`)."""
     fallback = fallback or fn
-    folder = store_dir()
-    if folder is None or jax.config.jax_disable_jit or device != jax.devices()[0]:
-        return fallback(*args)
-    arrays, static = eqx.partition(args, eqx.is_array)
-    key = _memo_key(fn, device, arrays, static)
-    if key is None:
-        counts["unkeyed"] += 1
-        return fallback(*args)
-    if key in _failed:
-        return fallback(*args)
+    return stored_stages([(fn, args)], device, compiler_options, lambda: fallback(*args))
+
+
+def stored_stages(stages, device, compiler_options, fallback):
+    """The last output of calls that run one after the other, each through a stored program,
+    compiled together (`_compile`: at once, one core each).
+
+    `stages` is [(fn, args)]; every stage after the first is called as `fn(*args, previous
+    stage's output)`. Its program is found or exported from the previous outputs' types, so
+    nothing runs before all are compiled. Where any stage cannot be stored (as in
+    `stored_call`), `fallback()` runs instead."""
+    folder = _usable(device)
+    if folder is None:
+        return fallback()
+    found, keys, stage_arrays, previous = [], [], [], None
     try:
-        compiled, out_tree = _program(key, fn, device, arrays, static, compiler_options, folder)
+        for index, (fn, args) in enumerate(stages):
+            inputs = args if index == 0 else (*args, previous)
+            arrays, static = eqx.partition(inputs, _is_input)
+            key = _memo_key(fn, device, arrays, static)
+            if key is None:
+                counts["unkeyed"] += 1
+                return fallback()
+            if key in _failed:
+                return fallback()
+            keys.append(key)
+            stage_arrays.append(arrays)
+            found.append(_lookup(key, fn, device, arrays, static, compiler_options, folder))
+            previous = _output_spec(found[-1])
+        pending = [(i, f) for i, f in enumerate(found) if isinstance(f, _Pending)]
+        if pending:
+            leaves = [jax.tree.leaves(stage_arrays[i]) for i, _ in pending]
+            entries = _compile_pending([f for _, f in pending], leaves, compiler_options)
+            for (i, _), entry in zip(pending, entries, strict=True):
+                found[i] = entry
     except Exception as error:  # noqa: BLE001  (not exportable: the fallback raises what is real)
         counts["failed"] += 1
-        _failed.add(key)  # not tried again in this process
+        _failed.update(keys)  # not tried again in this process
         log.info("jaxcrash: call not stored (%s: %s)", type(error).__name__, error)
-        return fallback(*args)
-    return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(arrays)))
+        return fallback()
+    out = None
+    for index, ((_, args), (compiled, out_tree)) in enumerate(zip(stages, found, strict=True)):
+        inputs = args if index == 0 else (*args, out)
+        leaves = jax.tree.leaves(eqx.filter(inputs, eqx.is_array))
+        out = jax.tree.unflatten(out_tree, compiled(*leaves))
+    return out

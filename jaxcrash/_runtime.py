@@ -10,7 +10,8 @@
   (`$XDG_CACHE_HOME/jaxcrash` or `~/.cache/jaxcrash` on Linux, `~/Library/Caches/jaxcrash` on
   macOS, `%LOCALAPPDATA%\\jaxcrash` on Windows): JAX's persistent compilation cache in `xla/`,
   so a second process skips XLA's compilation, and the engine's exported programs in
-  `programs/` (`jaxcrash._program_store`), so it skips tracing as well. `JAXCRASH_CACHE=0`
+  `programs/` (`jaxcrash._program_store`), so it skips tracing as well; a first run finds
+  `jaxcrash simulate`'s programs among those shipped with the package. `JAXCRASH_CACHE=0`
   turns both off, `JAXCRASH_CACHE=/some/dir` puts them in `/some/dir/xla` and
   `/some/dir/programs`; a compilation cache directory the user configured in JAX
   (`jax_compilation_cache_dir`) is left alone.

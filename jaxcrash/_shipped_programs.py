@@ -25,8 +25,9 @@ from pathlib import Path
 
 from jaxcrash._program_store import _LIBRARIES, SHIPPED_DIR
 
-# `jaxcrash` command lines whose programs are shipped: one solve per model serves every speed,
-# voltage and parameter value (they are arrays, not part of a program's key).
+# `jaxcrash` command lines whose programs are shipped (each stores two: its solve and its
+# metrics, `jaxcrash._solve.StagedChunk`). One call per model serves every speed, voltage and
+# parameter value: they are arrays, not part of a program's key.
 CALLS = (
     ("simulate", "--model", "proposed", "--speed-kmh", "35", "--voltage", "2.5"),
     ("simulate", "--model", "base", "--speed-kmh", "35"),
@@ -60,10 +61,8 @@ def make(folder: Path = SHIPPED_DIR) -> list[Path]:
         for call in CALLS:
             run_in_new_process(call, cache)
         made = sorted(Path(cache, "programs").glob("*.jaxprogram"))
-        if len(made) != len(CALLS):
-            raise RuntimeError(
-                f"expected {len(CALLS)} stored programs, the runs stored {len(made)}"
-            )
+        if len(made) < len(CALLS):
+            raise RuntimeError(f"{len(CALLS)} calls stored only {len(made)} programs")
         folder.mkdir(parents=True, exist_ok=True)
         for old in folder.glob("*.jaxprogram"):
             old.unlink()

@@ -31,7 +31,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
 
 import equinox as eqx
 import jax
@@ -42,7 +43,7 @@ from jax.sharding import Mesh, PartitionSpec
 from . import _lanes
 from ._lanes import SMALL_ENSEMBLE, SMALL_ENSEMBLE_CPU_OPTIONS
 from ._metrics import INTERPOLATIONS
-from ._program_store import stored_call
+from ._program_store import stored_call, stored_stages
 
 if TYPE_CHECKING:
     import diffrax as dfx
@@ -227,17 +228,60 @@ def _chunk_runner(size: int, devices, traced: bool):
 
 def _run_stored(jitted, options, chunk_fn, devices, lane_inputs, shared):
     args = (chunk_fn, devices, lane_inputs, shared)
-    return stored_call(_chunk_on_devices, devices[0], args, options, fallback=jitted)
+    if not isinstance(chunk_fn, StagedChunk):
+        return stored_call(_chunk_on_devices, devices[0], args, options, fallback=jitted)
+    stages = [
+        (_chunk_on_devices, (chunk_fn.solve, devices, lane_inputs, shared)),
+        (_finish_chunk, (chunk_fn.finish, lane_inputs, shared)),
+    ]
+    finish = _run_small_finish if options else _run_finish
+
+    def unstored():  # the same two programs (so the same results to the last bit)
+        solved = jitted(chunk_fn.solve, devices, lane_inputs, shared)
+        return finish(chunk_fn.finish, lane_inputs, shared, solved)
+
+    return stored_stages(stages, devices[0], options, unstored)
+
+
+def _finish_chunk(finish, lane_inputs, shared, solved):
+    """The second stage of a `StagedChunk` on one device (`_run_stored`)."""
+    with _checks_without_callbacks():
+        return finish(lane_inputs, shared, solved)
+
+
+_run_finish = eqx.filter_jit(_finish_chunk)
+_run_small_finish = eqx.filter_jit(_finish_chunk, compiler_options=SMALL_ENSEMBLE_CPU_OPTIONS)
+
+
+class StagedChunk(NamedTuple):
+    """A chunk function in two stages: `finish(lane_inputs, shared, solve(lane_inputs,
+    shared))`. Outside a trace on one device the stages are two programs, stored apart and
+    compiled at once on two cores (`jaxcrash._program_store.stored_stages`): a one-scenario
+    `peaks_and_crash_metrics` compiles its solve in about 2 s and its metrics in 0.5 s on a
+    2-core machine, 2.6-2.8 s as one program. (The two programs' results differ from one
+    program's in the last bits, so with the store off the stages are two programs too.)
+    Inside a trace, or across devices, they are one program, as any chunk function."""
+
+    solve: Callable
+    finish: Callable
+
+
+def _apply(chunk_fn, lane_inputs, shared):
+    """`chunk_fn(lane_inputs, shared)`, also of a `StagedChunk`."""
+    if isinstance(chunk_fn, StagedChunk):
+        return chunk_fn.finish(lane_inputs, shared, chunk_fn.solve(lane_inputs, shared))
+    return chunk_fn(lane_inputs, shared)
 
 
 def _run_chunk_traced(chunk_fn, devices, lane_inputs, shared):
     if len(devices) == 1:
-        return chunk_fn(lane_inputs, shared)
+        return _apply(chunk_fn, lane_inputs, shared)
     shared_arrays, shared_static = eqx.partition(shared, eqx.is_array)
     lane_arrays, lane_static = eqx.partition(lane_inputs, eqx.is_array)
 
     def local(lane_arrays, shared_arrays):
-        return chunk_fn(
+        return _apply(
+            chunk_fn,
             eqx.combine(lane_arrays, lane_static),
             eqx.combine(shared_arrays, shared_static),
         )

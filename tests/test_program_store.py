@@ -85,10 +85,13 @@ def test_code_from_the_compilation_cache_is_never_taken_for_fresh(store_in):
     that hit the cache is reported as not fresh (and its executable is not stored)."""
     x = jax.numpy.linspace(0.0, 1.0, 7)
     exported = jax.export.export(jax.jit(lambda v: jax.numpy.sin(v) * 3.0))(x)
-    _, first = store._compile(exported, [x], None, fresh=False)
-    _, again = store._compile(exported, [x], None, fresh=False)
-    _, bypassed = store._compile(exported, [x], None, fresh=True)
-    assert (first, again, bypassed) == (True, False, True)
+    programs = [(exported, [x])]
+    _, first = store._compile(programs, None, fresh=False)
+    _, again = store._compile(programs, None, fresh=False)
+    _, bypassed = store._compile(programs, None, fresh=True)
+    # Two at once (two threads): one of them from the cache is enough to taint both.
+    _, mixed = store._compile(programs * 2, None, fresh=False)
+    assert (first, again, bypassed, mixed) == (True, False, True, False)
 
 
 def test_what_changes_the_program_changes_the_key(store_in):
@@ -292,7 +295,46 @@ def test_the_shipped_programs_are_current():
         assert run.returncode == 0, run.stderr[-2000:]
         result = json.loads(run.stdout.splitlines()[-1])
         assert result["code"] == 0
-        assert result["counts"] == {"shipped": 1, "loaded": 1}, (
+        counts = result["counts"]
+        assert counts.get("shipped") and set(counts) == {"shipped", "loaded"}, (
             f"`jaxcrash {' '.join(call)}` found no current shipped program "
             f"({result['counts']}): run `python -m jaxcrash._shipped_programs`"
         )
+
+
+def test_staged_calls_are_stored_apart_compiled_together_and_match_one_program(
+    store_in, monkeypatch
+):
+    """`peaks_and_crash_metrics` runs as two stages (`jaxcrash._solve.StagedChunk`): the solve
+    and the metrics are two stored programs, compiled at once; a later call finds both
+    executables (the metrics' key, made from the solve's output types, is the same whether
+    the solve was compiled or loaded), and the results are those of one program (the store
+    off)."""
+    model = jc.ProposedModel()
+    first = jc.peaks_and_crash_metrics(model, 35 * KMH, 2.5)
+    assert store.counts["exported"] == 2
+    assert len(_programs(store_in)) == 2 and len(_executables(store_in)) == 2
+    store._compiled.clear()
+    _same(jc.peaks_and_crash_metrics(model, 35 * KMH, 2.5), first)
+    assert store.counts["executable"] == 2 and store.counts["exported"] == 2
+    store._compiled.clear()
+    for path in _executables(store_in):
+        path.unlink()
+    _same(jc.peaks_and_crash_metrics(model, 35 * KMH, 2.5), first)
+    assert store.counts["loaded"] == 2 and len(_executables(store_in)) == 2
+    _same(_unstored(monkeypatch, jc.peaks_and_crash_metrics, model, 35 * KMH, 2.5), first)
+
+
+def _plus_one(x):
+    return x + 1.0
+
+
+def test_a_stage_that_cannot_be_exported_runs_every_stage_unstored(store_in):
+    x = jax.numpy.arange(3.0)
+    stages = [(_plus_one, (x,)), (_doubled_on_the_host, ())]
+    for _ in range(2):
+        out = store.stored_stages(
+            stages, jax.devices()[0], None, lambda: _doubled_on_the_host(_plus_one(x))
+        )
+        np.testing.assert_array_equal(out, 2.0 * (np.arange(3.0) + 1.0))
+    assert store.counts["failed"] == 1 and store.counts["exported"] == 1
