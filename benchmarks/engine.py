@@ -288,15 +288,17 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
 
 
 def cli_startup() -> dict:
-    """Wall time of `jaxcrash simulate` in a new process: cold (empty compilation cache), with
-    the cache filled by that run, and with the cache turned off."""
+    """Wall time of `jaxcrash simulate` in a new process: cold (an empty cache folder, so the
+    programs shipped with the package are compiled), with the cache filled by that run, and
+    with the cache turned off (traced and compiled, as a first run without shipped programs)."""
     import tempfile
 
     exe = Path(sys.executable).with_name("jaxcrash")
     cmd = [str(exe), "simulate", "--model", "proposed", "--speed-kmh", "35", "--voltage", "2.5"]
     out = {}
     with tempfile.TemporaryDirectory() as cache:
-        for label, value in (("cold", cache), ("cached", cache), ("cache off", "0")):
+        cases = (("cold (shipped programs)", cache), ("cached", cache), ("cache off", "0"))
+        for label, value in cases:
             env = dict(os.environ, JAXCRASH_CACHE=value)
             t0 = time.perf_counter()
             subprocess.run(cmd, env=env, check=True, capture_output=True)

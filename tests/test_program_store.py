@@ -338,3 +338,18 @@ def test_a_stage_that_cannot_be_exported_runs_every_stage_unstored(store_in):
         )
         np.testing.assert_array_equal(out, 2.0 * (np.arange(3.0) + 1.0))
     assert store.counts["failed"] == 1 and store.counts["exported"] == 1
+
+
+def test_making_the_shipped_programs(tmp_path):
+    """`python -m jaxcrash._shipped_programs` writes one program per stage of each shipped
+    call and the versions they were made with (here into `tmp_path`; where the package's
+    are current, the same files)."""
+    from jaxcrash import _shipped_programs as shipped
+
+    made = shipped.make(tmp_path)
+    assert len(made) == 2 * len(shipped.CALLS)  # a solve and its metrics each
+    versions = dict(line.split() for line in (tmp_path / "VERSIONS").read_text().splitlines())
+    assert versions == shipped.library_versions()
+    if shipped.shipped_versions() == versions:
+        names = sorted(p.name for p in shipped.SHIPPED_DIR.glob("*.jaxprogram"))
+        assert sorted(p.name for p in made) == names
