@@ -47,21 +47,22 @@ that need compiling are compiled at once, one thread each. A one-scenario
 `peaks_and_crash_metrics` (what `jaxcrash simulate` prints) compiles its solve in about 2 s and
 its metrics in 0.5 s on a 2-core machine, against 2.6-2.8 s as one program.
 
-**Shipped programs.** The package comes with the stored programs of `jaxcrash simulate`'s
-solve for each model at its default settings (`jaxcrash/programs`, made by
-`python -m jaxcrash._shipped_programs`), so that the first run on a new machine, with an empty
-cache folder, skips tracing too (about 2.5 s of a 7.5 s start on a 2-core machine) and
-only compiles. They are keyed as any stored program, so they serve only the package's own sources
-with the library versions they were made with (`jaxcrash/programs/VERSIONS`); with other
-versions, or other settings, the first run traces as before. A shipped program that is used is
-copied into the user's store; one that does not load is passed over, never removed.
+**Shipped programs.** The package comes with the stored programs of `jaxcrash simulate` (its
+solve and its metrics) for each model at its default settings (`jaxcrash/programs`, made by
+`python -m jaxcrash._shipped_programs`), so that the first run on a new machine, with an
+empty cache folder, skips tracing too (about 2.5 s of a 7.5 s start on a 2-core machine) and
+only compiles. They are keyed as any stored program, so they serve only the package's own
+sources with the library versions they were made with (`jaxcrash/programs/VERSIONS`); with
+other versions, or other settings, the first run traces as before. A shipped program that is
+used is copied into the user's store; one that does not load is passed over, never removed.
 
 **Safety.** A stored program is StableHLO, with no machine code; an executable is for one
 machine kind and one jaxlib. Files are written to a temporary name and then renamed into place.
 An executable's bytes carry their SHA-256, checked before they reach XLA. A file that does not
 load is removed, and the call is exported or compiled again. `JAXCRASH_CACHE=0` turns the
-store off, shipped programs included, along with the compilation cache. The files are loaded with `pickle`, as JAX's own
-cache does with compiled code, so the cache folder must be the user's own.
+store off, shipped programs included, along with the compilation cache. The files are loaded
+with `pickle`, as JAX's own cache does with compiled code, so the cache folder must be the
+user's own.
 """
 
 from __future__ import annotations
@@ -422,8 +423,9 @@ def _remember(slot, entry) -> None:
 
 
 def _compile_pending(pending: list, leaves: list, compiler_options) -> list:
-    """Compile the `_Pending` calls together (inputs `leaves`, one list each), store the
-    executables that can be, and return their (compiled program, output structure)."""
+    """Compile the `_Pending` calls together (inputs `leaves`, one list each), store their
+    executables (all, or none where one makes custom calls a new process cannot prepare),
+    and return their (compiled program, output structure)."""
     targets = [_custom_calls(p.exported) for p in pending]
     storable = all(map(_storable, targets))
     programs = [(p.exported, x) for p, x in zip(pending, leaves, strict=True)]
