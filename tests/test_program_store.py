@@ -20,8 +20,9 @@ KMH = 1 / 3.6
 @pytest.fixture
 def store_in(tmp_path, monkeypatch):
     """An empty store in `tmp_path`, with nothing compiled in memory, fresh counts, no shipped
-    programs (`tmp_path / "shipped"`) and an empty XLA compilation cache beside it (as a first run has: an executable is stored only
-    where XLA compiled it, not where it came from that cache)."""
+    programs (`tmp_path / "shipped"`) and an empty XLA compilation cache beside it (as a first
+    run has: an executable is stored only where XLA compiled it, not where it came from that
+    cache)."""
     from jax.experimental.compilation_cache import compilation_cache
 
     monkeypatch.setenv("JAXCRASH_CACHE", str(tmp_path))
@@ -89,7 +90,7 @@ def test_code_from_the_compilation_cache_is_never_taken_for_fresh(store_in):
     _, first = store._compile(programs, None, fresh=False)
     _, again = store._compile(programs, None, fresh=False)
     _, bypassed = store._compile(programs, None, fresh=True)
-    # Two at once (two threads): one of them from the cache is enough to taint both.
+    # Two at once (two threads), both from the cache: not fresh.
     _, mixed = store._compile(programs * 2, None, fresh=False)
     assert (first, again, bypassed, mixed) == (True, False, True, False)
 
