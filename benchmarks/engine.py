@@ -29,9 +29,14 @@ sys.path.insert(0, str(ROOT / "tests"))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 KMH = 1 / 3.6
+GRADIENT_ROUNDS = 5  # rounds of the gradient timings (best of them reported)
 STAGES = ("bumper", "mr", "spring", "piston")
 # Peaks on the dense output's cubic, with no deceleration control (`SolverSettings`).
 DENSE = {"peak_interpolation": "dense", "deceleration_tolerance": None}
+
+
+def plural(n: int, word: str) -> str:
+    return f"{n:,} {word}{'' if n == 1 else 's'}"
 
 
 def settings_label(settings: dict) -> str:
@@ -258,20 +263,27 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         forces = jnp.stack([p.force_N[s] for s in STAGES], axis=-1)
         return jnp.concatenate([p.displacement_m, p.deceleration_ms2, forces], axis=-1)
 
-    def timed(fn, *args):
+    calls = {
+        "forward": (eqx.filter_jit(mean_peak), model),
+        "reverse": (eqx.filter_jit(eqx.filter_grad(mean_peak)), model),
+    }
+    if jacobian:
+        calls["jacfwd"] = (jax.jit(jax.jacfwd(all_peaks)), values)
+    first, times = {}, {k: [] for k in calls}
+    for key, (fn, arg) in calls.items():
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        first = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(3):
+        jax.block_until_ready(fn(arg))
+        first[key] = time.perf_counter() - t0
+    # The calls in turn, round after round: a slow phase of the machine then slows each of
+    # them alike, and the ratio of one round compares calls made seconds apart.
+    for _ in range(GRADIENT_ROUNDS):
+        for key, (fn, arg) in calls.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            best = min(best, time.perf_counter() - t0)
-        return best, first - best
-
-    fwd, fwd_c = timed(eqx.filter_jit(mean_peak), model)
-    rev, rev_c = timed(eqx.filter_jit(eqx.filter_grad(mean_peak)), model)
-    jac, jac_c = timed(jax.jit(jax.jacfwd(all_peaks)), values) if jacobian else (None, None)
+            jax.block_until_ready(fn(arg))
+            times[key].append(time.perf_counter() - t0)
+    best = {key: min(t) for key, t in times.items()}
+    fwd, rev, jac = best["forward"], best["reverse"], best.get("jacfwd")
+    round_ratios = [r / f for r, f in zip(times["reverse"], times["forward"], strict=True)]
     return {
         "n": n,
         "settings": settings or {},
@@ -280,32 +292,37 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         "forward_s": fwd,
         "reverse_s": rev,
         "jacfwd_s": jac,
-        "compile_s": {"forward": fwd_c, "reverse": rev_c, "jacfwd": jac_c},
+        "round_ratios": round_ratios,
+        "compile_s": {key: first[key] - best.get(key, 0.0) for key in first},
     }
 
 
 # ---- start-up of the command line ----------------------------------------------------------------
 
 
-def cli_startup() -> dict:
-    """Wall time of `jaxcrash simulate` in a new process: cold (an empty cache folder, so the
-    programs shipped with the package are compiled), with the cache filled by that run, and
-    with the cache turned off (traced and compiled, as a first run without shipped programs)."""
+def cli_startup(rounds: int = 3) -> dict:
+    """Wall times [s] of `jaxcrash simulate` in a new process, `rounds` rounds of: cold (an
+    empty cache folder, so the programs shipped with the package are compiled), with the cache
+    filled by that run, and with the cache turned off (traced and compiled, as a first run
+    without shipped programs); and of `import jaxcrash`. The cases are taken in turn, so that
+    a slow phase of the machine does not fall on one case only. {case: [seconds per round]}."""
     import tempfile
 
     exe = Path(sys.executable).with_name("jaxcrash")
     cmd = [str(exe), "simulate", "--model", "proposed", "--speed-kmh", "35", "--voltage", "2.5"]
-    out = {}
-    with tempfile.TemporaryDirectory() as cache:
-        cases = (("cold (shipped programs)", cache), ("cached", cache), ("cache off", "0"))
-        for label, value in cases:
-            env = dict(os.environ, JAXCRASH_CACHE=value)
-            t0 = time.perf_counter()
-            subprocess.run(cmd, env=env, check=True, capture_output=True)
-            out[label] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import jaxcrash"], check=True)
-    out["import jaxcrash"] = time.perf_counter() - t0
+    out: dict[str, list[float]] = {}
+
+    def timed(label, args, env):
+        t0 = time.perf_counter()
+        subprocess.run(args, env=env, check=True, capture_output=True)
+        out.setdefault(label, []).append(time.perf_counter() - t0)
+
+    for _ in range(rounds):
+        with tempfile.TemporaryDirectory() as cache:
+            for label, value in (("cold (shipped programs)", cache), ("cached", cache)):
+                timed(label, cmd, dict(os.environ, JAXCRASH_CACHE=value))
+        timed("cache off", cmd, dict(os.environ, JAXCRASH_CACHE="0"))
+        timed("import jaxcrash", [sys.executable, "-c", "import jaxcrash"], dict(os.environ))
     return out
 
 
@@ -457,7 +474,10 @@ def main():
     wp_rtols = (1e-5, 1e-6) if quick else (1e-5, 4e-6, 2e-6, 1e-6, 3e-7, 1e-7)
     batch_sizes = (1, 100, 2_000) if quick else (1, 10, 100, 1_000, 10_000, 100_000, 1_000_000)
     grad_lanes = 8 if quick else 256
-    grad_lanes_large = 64 if quick else 4_096  # reverse mode only: the work per kernel dominates
+    # reverse mode only: the gradient's cost per lane is lowest near 1,024 lanes, the forward
+    # pass's falls up to the largest ensemble (4,096 lanes)
+    grad_lanes_mid = 32 if quick else 1_024
+    grad_lanes_large = 64 if quick else 4_096
     suffix = "-quick" if quick else ""
 
     refs = references(n_ref)
@@ -542,11 +562,12 @@ def main():
         HERE / f"throughput-vs-batch{suffix}.png",
     )
     grads = in_child({"kind": "gradients", "n": grad_lanes}, 2)
+    grads_mid = in_child({"kind": "gradients", "n": grad_lanes_mid, "jacobian": False}, 2)
     grads_large = in_child({"kind": "gradients", "n": grad_lanes_large, "jacobian": False}, 2)
     grads_dense = in_child(
         {"kind": "gradients", "n": grad_lanes, "jacobian": False, "settings": DENSE}, 2
     )
-    startup = cli_startup()
+    startup = cli_startup(1 if quick else 3)
     flops = flops_per_lane_step()
 
     import jaxcrash as jc
@@ -633,22 +654,29 @@ def main():
         "",
         (
             f"All {g['parameters']} model parameters; every call is traced (`jax.jit`), so it "
-            "runs on one device. Best of 3 after compilation."
+            "runs on one device. After compilation the calls of a size are timed in turn, "
+            f"{GRADIENT_ROUNDS} rounds; the wall time is the best round, the ratio that of the "
+            'best times, and the column "in one round" gives the lowest and highest ratio of '
+            "the gradient to the forward pass within a round."
         ),
         "",
-        "| scenarios | computation | wall time [s] | ratio to forward | compile [s] |",
-        "|---:|---|---:|---:|---:|",
+        (
+            "| scenarios | computation | wall time [s] | ratio to forward | in one round "
+            "| compile [s] |"
+        ),
+        "|---:|---|---:|---:|---:|---:|",
     ]
-    for g in (grads, grads_large, grads_dense):
+    for g in (grads, grads_mid, grads_large, grads_dense):
         named = "" if not g["settings"] else f" ({settings_label(g['settings'])})"
         lines += [
             (
                 f"| {g['n']:,} | forward{named}: batch mean of the occupant's peak deceleration "
-                f"| {g['forward_s']:.3f} | 1.0x | {g['compile_s']['forward']:.1f} |"
+                f"| {g['forward_s']:.3f} | 1.0x | | {g['compile_s']['forward']:.1f} |"
             ),
             (
                 f"| {g['n']:,} | reverse-mode gradient of it (recursive checkpointing) "
                 f"| {g['reverse_s']:.3f} | {g['reverse_s'] / g['forward_s']:.1f}x "
+                f"| {min(g['round_ratios']):.1f}-{max(g['round_ratios']):.1f}x "
                 f"| {g['compile_s']['reverse']:.1f} |"
             ),
         ]
@@ -656,17 +684,23 @@ def main():
             lines.append(
                 f"| {g['n']:,} | forward-mode Jacobian: {g['peaks']} peaks x {g['parameters']} "
                 f"parameters per scenario (`jax.jacfwd`, `diffrax.ForwardMode`) "
-                f"| {g['jacfwd_s']:.3f} | {g['jacfwd_s'] / g['forward_s']:.1f}x "
+                f"| {g['jacfwd_s']:.3f} | {g['jacfwd_s'] / g['forward_s']:.1f}x | "
                 f"| {g['compile_s']['jacfwd']:.1f} |"
             )
+    rounds = plural(len(next(iter(startup.values()))), "round")
+    command = "jaxcrash simulate --model proposed --speed-kmh 35 --voltage 2.5"
     lines += [
         "",
         "## Start-up of `jaxcrash simulate` (new process, wall time)",
         "",
-        "| case | seconds |",
-        "|---|---:|",
+        f"`{command}`, {rounds} with the cases in turn.",
+        "",
+        "| case | median [s] | lowest-highest [s] |",
+        "|---|---:|---:|",
     ]
-    lines += [f"| {k} | {v:.2f} |" for k, v in startup.items()]
+    lines += [
+        f"| {k} | {np.median(v):.2f} | {min(v):.2f}-{max(v):.2f} |" for k, v in startup.items()
+    ]
     mhz = cpu_mhz()
     per_cycle, units = float64_flops_per_cycle()
     peak_gflops = per_cycle * mhz / 1e3
