@@ -293,7 +293,7 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         "reverse_s": rev,
         "jacfwd_s": jac,
         "round_ratios": round_ratios,
-        "compile_s": {key: first[key] - best.get(key, 0.0) for key in first},
+        "compile_s": {key: first[key] - best[key] for key in first},
     }
 
 
