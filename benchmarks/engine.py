@@ -30,6 +30,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 KMH = 1 / 3.6
 GRADIENT_ROUNDS = 5  # rounds of the gradient timings (best of them reported)
+STARTUP_CALL = ("simulate", "--model", "proposed", "--speed-kmh", "35", "--voltage", "2.5")
 STAGES = ("bumper", "mr", "spring", "piston")
 # Peaks on the dense output's cubic, with no deceleration control (`SolverSettings`).
 DENSE = {"peak_interpolation": "dense", "deceleration_tolerance": None}
@@ -309,7 +310,7 @@ def cli_startup(rounds: int = 3) -> dict:
     import tempfile
 
     exe = Path(sys.executable).with_name("jaxcrash")
-    cmd = [str(exe), "simulate", "--model", "proposed", "--speed-kmh", "35", "--voltage", "2.5"]
+    cmd = [str(exe), *STARTUP_CALL]
     out: dict[str, list[float]] = {}
 
     def timed(label, args, env):
@@ -688,7 +689,7 @@ def main():
                 f"| {g['compile_s']['jacfwd']:.1f} |"
             )
     rounds = plural(len(next(iter(startup.values()))), "round")
-    command = "jaxcrash simulate --model proposed --speed-kmh 35 --voltage 2.5"
+    command = " ".join(("jaxcrash", *STARTUP_CALL))
     lines += [
         "",
         "## Start-up of `jaxcrash simulate` (new process, wall time)",
