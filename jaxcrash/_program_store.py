@@ -125,19 +125,28 @@ def store_dir() -> Path | None:
 @functools.cache
 def _environment_digest() -> str:
     """Digest of the package's sources and the libraries' versions (fixed for a process)."""
-    from importlib import metadata
-
     digest = hashlib.sha256(f"format {FORMAT}".encode())
     package = Path(__file__).resolve().parent
     for path in sorted(package.rglob("*.py")):
         digest.update(str(path.relative_to(package)).encode())
         digest.update(path.read_bytes())
+    for name, version in library_versions().items():
+        digest.update(f"{name} {version}".encode())
+    return digest.hexdigest()
+
+
+def library_versions() -> dict[str, str]:
+    """The installed versions of the libraries a program's key holds ("absent" for one that
+    is not installed)."""
+    from importlib import metadata
+
+    versions = {}
     for name in _LIBRARIES:
         try:
-            digest.update(f"{name} {metadata.version(name)}".encode())
+            versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
-            digest.update(f"{name} absent".encode())
-    return digest.hexdigest()
+            versions[name] = "absent"
+    return versions
 
 
 def _describe(leaf) -> str:

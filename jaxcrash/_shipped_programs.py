@@ -20,10 +20,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from importlib import metadata
 from pathlib import Path
 
-from jaxcrash._program_store import _LIBRARIES, SHIPPED_DIR
+from jaxcrash._program_store import SHIPPED_DIR, library_versions
 
 # `jaxcrash` command lines whose programs are shipped (each stores two: its solve and its
 # metrics, `jaxcrash._solve.StagedChunk`). One call per model serves every speed, voltage and
@@ -33,11 +32,6 @@ CALLS = (
     ("simulate", "--model", "base", "--speed-kmh", "35"),
 )
 VERSIONS_FILE = SHIPPED_DIR / "VERSIONS"
-
-
-def library_versions() -> dict[str, str]:
-    """The installed versions of the libraries a program's key holds."""
-    return {name: metadata.version(name) for name in _LIBRARIES}
 
 
 def shipped_versions() -> dict[str, str]:
