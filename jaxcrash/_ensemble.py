@@ -75,6 +75,7 @@ def resolved_solver(settings, model, lanes: int) -> dfx.AbstractSolver:
         method=settings.method,
         unroll_stages=not small,
         dense_factor=small,
+        by_rows=True,  # `vector_field` takes the state's rows too: a Jacobian at a third of the cost
         rate_tolerance=(
             None if settings.deceleration_tolerance is None else (settings.rtol, settings.atol)
         ),

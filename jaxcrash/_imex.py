@@ -170,23 +170,46 @@ class SparsityPattern(eqx.Module):
         return cls.of(np.ones((n, n)))
 
 
-def lane_jacobian(fn, y, pattern: SparsityPattern, colours=None) -> dict:
+def lane_jacobian(fn, y, pattern: SparsityPattern, colours=None, by_rows: bool = False) -> dict:
     """The non-zero entries {(i, j): (N,)} of d fn(y)[:n] / d y[:n] for every lane of `y`
     (shape (n_state, N), lanes independent) in the columns of `colours` (default: the
     state-dependent ones, `pattern.colours`), by forward-mode AD: one JVP per colour, each
-    along "unit vector in every column of the colour, in every lane"."""
+    along "unit vector in every column of the colour, in every lane".
+
+    `by_rows`: `fn` also takes and returns the state as a tuple of its rows (N,) each. Each
+    colour's JVP is then taken with respect to its own rows only, the others held constant,
+    so that only the operations that depend on those rows are differentiated (for the crash
+    models a quarter of the cost of JVPs along whole states, which carry zero tangents through
+    every operation)."""
     n = pattern.n
     colours = pattern.colours if colours is None else colours
     if not colours:
         return {}
-    directions = np.zeros((len(colours),) + y.shape[:1] + (1,))
-    for c, group in enumerate(colours):
-        directions[c, list(group)] = 1.0
-    directions = jnp.broadcast_to(jnp.asarray(directions, y.dtype), (len(directions),) + y.shape)
-    columns = jax.vmap(lambda d: jax.jvp(lambda yy: fn(yy)[:n], (y,), (d,))[1])(directions)
     colour_of = {j: c for c, group in enumerate(colours) for j in group}
+    if by_rows:
+        rows = tuple(jnp.unstack(y))
+        columns = []
+        for group in colours:
+
+            def along(*entries, group=group):
+                perturbed = list(rows)
+                for j, entry in zip(group, entries, strict=True):
+                    perturbed[j] = entry
+                return fn(tuple(perturbed))[:n]
+
+            primals = tuple(rows[j] for j in group)
+            ones = tuple(jnp.ones_like(row) for row in primals)
+            columns.append(jax.jvp(along, primals, ones)[1])
+    else:
+        directions = np.zeros((len(colours),) + y.shape[:1] + (1,))
+        for c, group in enumerate(colours):
+            directions[c, list(group)] = 1.0
+        directions = jnp.broadcast_to(
+            jnp.asarray(directions, y.dtype), (len(directions),) + y.shape
+        )
+        columns = jax.vmap(lambda d: jax.jvp(lambda yy: fn(yy)[:n], (y,), (d,))[1])(directions)
     return {
-        (i, j): columns[colour_of[j], i]
+        (i, j): columns[colour_of[j]][i]
         for i in range(n)
         for j in colour_of
         if pattern.nonzero[i][j]
@@ -299,6 +322,9 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     - `dense_factor`: invert I - h gamma J as a dense matrix in a loop over its columns
       (`dense_inverse`) instead of the sparse elimination written out entry by entry (much
       faster to compile, slower to run for large ensembles).
+    - `by_rows`: the term's vector field also takes and returns the state as a tuple of its
+      rows (N,) each; the Jacobian is then evaluated one colour of rows at a time, see
+      `lane_jacobian`.
     - `rate_tolerance`, `rate_rows`, `rate_factor`: the rates dy/dt of the state rows
       `rate_rows` are held as well to `rate_factor` times the tolerances
       `rate_tolerance = (rtol, atol)` (those of the step-size controller), see
@@ -310,6 +336,7 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
     min_step: float = eqx.field(static=True, default=1e-9)
     unroll_stages: bool = eqx.field(static=True, default=False)
     dense_factor: bool = eqx.field(static=True, default=False)
+    by_rows: bool = eqx.field(static=True, default=False)
     rate_tolerance: tuple[float, float] | None = eqx.field(static=True, default=None)
     rate_rows: tuple[int, ...] = eqx.field(static=True, default=())
     rate_factor: float = eqx.field(static=True, default=1.0)
@@ -331,7 +358,8 @@ class LinearImplicitARK(dfx.AbstractAdaptiveSolver):
         def fn(yy):
             return terms.vf(t, yy, args)
 
-        return jax.lax.stop_gradient(lane_jacobian(fn, y, self.pattern, colours))
+        entries = lane_jacobian(fn, y, self.pattern, colours, by_rows=self.by_rows)
+        return jax.lax.stop_gradient(entries)
 
     def init(self, terms, t0, t1, y0, args):
         f0 = terms.vf(t0, y0, args)

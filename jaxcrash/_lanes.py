@@ -38,11 +38,13 @@ def model_axes(model):
 
 
 def over_lanes(fn):
-    """`fn(model, y, voltage)` of one lane, applied to an ensemble `y` (state, N), `voltage` (N,)
-    (outputs get the lane axis last)."""
+    """`fn(model, y, voltage)` of one lane, applied to an ensemble `y` (state, N), or a tuple of
+    its rows (N,) each, and `voltage` (N,) (outputs get the lane axis last)."""
 
     def mapped(model, y, voltage):
-        return jax.vmap(fn, in_axes=(model_axes(model), 1, 0), out_axes=-1)(model, y, voltage)
+        lane_axis = 0 if isinstance(y, tuple) else 1
+        in_axes = (model_axes(model), lane_axis, 0)
+        return jax.vmap(fn, in_axes=in_axes, out_axes=-1)(model, y, voltage)
 
     return mapped
 
@@ -68,9 +70,12 @@ def _lane_energy(model, y):
 
 
 def vector_field(t, y, args):
-    """The ensemble's right-hand side (state, N); `args` = (model, voltage (N,))."""
+    """The ensemble's right-hand side (state, N); `args` = (model, voltage (N,)). Given the
+    state as a tuple of its rows (N,), it returns a tuple of rows too (for
+    `jaxcrash._imex.LinearImplicitARK(by_rows=True)`)."""
     model, voltage = args
-    return over_lanes(lambda m, yy, v: lane_vector_field(m, t, yy, v))(model, y, voltage)
+    rates = over_lanes(lambda m, yy, v: lane_vector_field(m, t, yy, v))(model, y, voltage)
+    return tuple(jnp.unstack(rates)) if isinstance(y, tuple) else rates
 
 
 def observe(t, y, args):

@@ -28,8 +28,10 @@ def state_rows(y) -> tuple[jax.Array, ...]:
     """The entries of a state vector as separate arrays. Read a state through this rather than
     by indexing: in reverse mode the rows' cotangents are then stacked once, where every
     `y[i]` would be transposed into a padding of the whole (state, lanes) array, a cost that
-    grows with the square of the state size."""
-    return jnp.unstack(y)
+    grows with the square of the state size. A state already given as a tuple of its entries
+    is returned as it is: a Jacobian-vector product along a few entries (the solver's
+    Jacobian, `jaxcrash._imex.lane_jacobian`) then differentiates only what depends on them."""
+    return tuple(y) if isinstance(y, tuple) else jnp.unstack(y)
 
 
 def _abs_pow(a, p):
