@@ -179,7 +179,7 @@ def lane_jacobian(fn, y, pattern: SparsityPattern, colours=None, by_rows: bool =
     `by_rows`: `fn` also takes and returns the state as a tuple of its rows (N,) each. Each
     colour's JVP is then taken with respect to its own rows only, the others held constant,
     so that only the operations that depend on those rows are differentiated (for the crash
-    models a quarter of the cost of JVPs along whole states, which carry zero tangents through
+    models about a third of the cost of JVPs along whole states, which carry zero tangents through
     every operation)."""
     n = pattern.n
     colours = pattern.colours if colours is None else colours
