@@ -242,6 +242,7 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
     import equinox as eqx
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     import jaxcrash as jc
 
@@ -264,17 +265,28 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         forces = jnp.stack([p.force_N[s] for s in STAGES], axis=-1)
         return jnp.concatenate([p.displacement_m, p.deceleration_ms2, forces], axis=-1)
 
+    checkpointed = dataclasses.replace(chosen, adjoint=dfx.RecursiveCheckpointAdjoint())
+
+    def mean_peak_checkpointed(m):
+        return jnp.mean(jc.peaks(m, speeds, volts, settings=checkpointed).deceleration_ms2[:, 3])
+
     calls = {
         "forward": (eqx.filter_jit(mean_peak), model),
         "reverse": (eqx.filter_jit(eqx.filter_grad(mean_peak)), model),
+        # diffrax's own reverse pass of the same steps, the reference of the engine's adjoint
+        "reverse_checkpointed": (eqx.filter_jit(eqx.filter_grad(mean_peak_checkpointed)), model),
     }
     if jacobian:
         calls["jacfwd"] = (jax.jit(jax.jacfwd(all_peaks)), values)
-    first, times = {}, {k: [] for k in calls}
+    first, times, results = {}, {k: [] for k in calls}, {}
     for key, (fn, arg) in calls.items():
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(arg))
+        results[key] = jax.block_until_ready(fn(arg))
         first[key] = time.perf_counter() - t0
+    # largest difference between the two reverse passes, relative to the largest derivative
+    ours = np.asarray([float(results["reverse"].params()[k]) for k in names])
+    theirs = np.asarray([float(results["reverse_checkpointed"].params()[k]) for k in names])
+    agreement = float(np.max(np.abs(ours - theirs)) / np.max(np.abs(theirs)))
     # The calls in turn, round after round: a slow phase of the machine then slows each of
     # them alike, and the ratio of one round compares calls made seconds apart.
     for _ in range(GRADIENT_ROUNDS):
@@ -293,6 +305,8 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         "forward_s": fwd,
         "reverse_s": rev,
         "jacfwd_s": jac,
+        "reverse_checkpointed_s": best["reverse_checkpointed"],
+        "gradient_agreement": agreement,
         "round_ratios": round_ratios,
         "compile_s": {key: first[key] - best[key] for key in first},
     }
@@ -675,10 +689,17 @@ def main():
                 f"| {g['forward_s']:.3f} | 1.0x | | {g['compile_s']['forward']:.1f} |"
             ),
             (
-                f"| {g['n']:,} | reverse-mode gradient of it (recursive checkpointing) "
+                f"| {g['n']:,} | reverse-mode gradient of it (the engine's `StoredStepsAdjoint`) "
                 f"| {g['reverse_s']:.3f} | {g['reverse_s'] / g['forward_s']:.1f}x "
                 f"| {min(g['round_ratios']):.1f}-{max(g['round_ratios']):.1f}x "
                 f"| {g['compile_s']['reverse']:.1f} |"
+            ),
+            (
+                f"| {g['n']:,} | the same with diffrax's recursive checkpointing (largest "
+                f"difference {g['gradient_agreement']:.1e} of the largest derivative) "
+                f"| {g['reverse_checkpointed_s']:.3f} "
+                f"| {g['reverse_checkpointed_s'] / g['forward_s']:.1f}x | "
+                f"| {g['compile_s']['reverse_checkpointed']:.1f} |"
             ),
         ]
         if g["jacfwd_s"] is not None:

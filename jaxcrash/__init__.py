@@ -47,4 +47,8 @@ def __getattr__(name):
         from ._tracking import PeakTracking
 
         return PeakTracking
+    if name == "StoredStepsAdjoint":  # a diffrax adjoint, likewise
+        from ._adjoint import StoredStepsAdjoint
+
+        return StoredStepsAdjoint
     raise AttributeError(f"module 'jaxcrash' has no attribute {name!r}")

@@ -20,6 +20,7 @@ import optimistix as optx
 from diffrax._root_finder import use_stepsize_tol  # private in diffrax 0.7; pinned <0.8
 
 from . import _lanes
+from ._adjoint import StoredStepsAdjoint
 from ._imex import LinearImplicitARK, SparsityPattern
 from ._lanes import energy, lane_vector_field, observe, over_lanes, vector_field
 from ._metrics import (
@@ -164,7 +165,7 @@ def _diffeqsolve(model, speed, voltage, t_end, settings, saveat, solver, preener
         saveat=saveat,
         stepsize_controller=controller(settings, model.n_dynamic, step_ts, model.jump_times),
         max_steps=settings.max_steps,
-        adjoint=dfx.RecursiveCheckpointAdjoint() if settings.adjoint is None else settings.adjoint,
+        adjoint=StoredStepsAdjoint() if settings.adjoint is None else settings.adjoint,
         throw=False,
     )
 

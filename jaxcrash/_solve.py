@@ -91,8 +91,14 @@ class SolverSettings(eqx.Module):
       control its reverse-mode derivatives of deceleration peaks are far less accurate (M4's
       with respect to M4's mass at 56 km/h, 2.5 V: 3.8e-2 relative error against 5.5e-4 for
       the default; `benchmarks/README.md`).
-    - `adjoint`: how gradients are taken, a diffrax adjoint; None (default): diffrax's recursive
-      checkpointing (`diffrax.RecursiveCheckpointAdjoint()`).
+    - `adjoint`: how reverse-mode gradients are taken, a diffrax adjoint. None (default): the
+      engine's `jaxcrash.StoredStepsAdjoint()` (`jaxcrash._adjoint`): the forward pass stores
+      the accepted steps and the backward pass goes back over them one step at a time (about
+      3.3-4.5x the forward pass for a batch-mean peak, where diffrax's recursive checkpointing,
+      `diffrax.RecursiveCheckpointAdjoint()`, takes 4.5-6.8x; `benchmarks/README.md`). Solves
+      it does not cover (saved histories, other solvers) go to the recursive checkpointing. A
+      differentiated solve has room for at least 1,024 steps (a single scenario for
+      `max_steps`); beyond that its lanes are flagged as having hit the step limit.
     """
 
     solver: dfx.AbstractSolver | None = None
