@@ -28,9 +28,11 @@ neighbour gives the same value and derivative.
 
 **What it covers.** Solves of `PeakTracking(LinearImplicitARK(...))` with Hermite peak
 location, `SaveAt(t1=True, solver_state=True)`, no events and no jump or step times in the
-controller: `jaxcrash.peaks` and every public function built on it. Every other solve (saved
-histories, a user-chosen solver, the dense peak cubic, a voltage schedule's kinks) is handed
-to `diffrax.RecursiveCheckpointAdjoint`, so the choice is always safe.
+controller: `jaxcrash.peaks` and every public function built on it, for ensembles of at least
+`STORED_FROM_LANES` (1,024) lanes. Every other solve (saved histories, a user-chosen solver,
+the dense peak cubic, a voltage schedule's kinks, and smaller ensembles, where diffrax's
+reverse pass measured faster) is handed to `diffrax.RecursiveCheckpointAdjoint`, so the
+choice is always safe.
 
 **Step limit.** A differentiated solve stops once its room for stored steps is full
 (`StoredStepsAdjoint.max_stored_steps`: by default the solve's own `max_steps` for a single
@@ -59,16 +61,18 @@ from ._tracking import PeakTracking
 _inner_loop = functools.partial(jax.named_call(eqxi.while_loop, name="inner-loop"), kind="lax")
 _outer_loop = functools.partial(jax.named_call(eqxi.while_loop, name="outer-loop"), kind="lax")
 
+STORED_FROM_LANES = 1_024  # ensembles from which this adjoint is faster than diffrax's
 RECOMPUTE_FROM_LANES = 2_048  # ensembles from which the backward pass recomputes the model
 STORE_BYTES = 32 * 2**20  # default room for stored steps: this many bytes per solve, ...
 MIN_STORED_STEPS = 1_024  # ... but at least this many steps
 
 
-def _covered(solver, stepsize_controller, event, saveat, passed_states) -> bool:
+def _covered(terms, solver, stepsize_controller, event, saveat, passed_states) -> bool:
     """Whether `StoredStepsAdjoint` can take this solve (see the module doc)."""
     subs = saveat.subs
     return (
-        isinstance(solver, PeakTracking)
+        isinstance(getattr(terms, "term", None), dfx.ODETerm)  # diffrax wraps the user's term
+        and isinstance(solver, PeakTracking)
         and solver.interpolation == "hermite"
         and isinstance(solver.solver, LinearImplicitARK)
         and event is None
@@ -290,6 +294,9 @@ class StoredStepsAdjoint(dfx.AbstractAdjoint):
       crash solves take 100-250 steps at the default tolerances and about 1,250 at
       `rtol=1e-9`; the room is also paid for in time (the buffer is filled before the solve),
       so it is kept small for large ensembles (`benchmarks/README.md`).
+    - `from_lanes`: ensembles of fewer lanes are handed to the recursive checkpointing, which
+      is the faster of the two there. None (default): `STORED_FROM_LANES` (1,024); 1 takes
+      every covered solve.
     - `recompute_model`: in the backward pass, keep only the inputs of each model evaluation
       and evaluate it again where its derivative is formed (less memory traffic, more
       arithmetic). None (default): from `RECOMPUTE_FROM_LANES` lanes per ensemble on, where
@@ -297,6 +304,7 @@ class StoredStepsAdjoint(dfx.AbstractAdjoint):
     """
 
     max_stored_steps: int | None = eqx.field(static=True, default=None)
+    from_lanes: int | None = eqx.field(static=True, default=None)
     recompute_model: bool | None = eqx.field(static=True, default=None)
 
     def room(self, y0) -> int:
@@ -306,12 +314,10 @@ class StoredStepsAdjoint(dfx.AbstractAdjoint):
         return max(MIN_STORED_STEPS, STORE_BYTES // (y0.size * y0.dtype.itemsize))
 
     def __check_init__(self):
-        if self.max_stored_steps is not None and not (
-            isinstance(self.max_stored_steps, int) and self.max_stored_steps >= 1
-        ):
-            raise ValueError(
-                f"max_stored_steps {self.max_stored_steps!r} is invalid: must be an integer >= 1"
-            )
+        for name in ("max_stored_steps", "from_lanes"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name} {value!r} is invalid: must be an integer >= 1")
 
     def loop(
         self,
@@ -329,12 +335,19 @@ class StoredStepsAdjoint(dfx.AbstractAdjoint):
         passed_controller_state,
         **kwargs,
     ):
-        if max_steps is None or not _covered(
-            solver,
-            stepsize_controller,
-            event,
-            saveat,
-            (passed_solver_state, passed_controller_state),
+        lanes = init_state.y.shape[-1] if jnp.ndim(init_state.y) else 1
+        from_lanes = STORED_FROM_LANES if self.from_lanes is None else self.from_lanes
+        if (
+            lanes < from_lanes
+            or max_steps is None
+            or not _covered(
+                terms,
+                solver,
+                stepsize_controller,
+                event,
+                saveat,
+                (passed_solver_state, passed_controller_state),
+            )
         ):
             return dfx.RecursiveCheckpointAdjoint().loop(
                 args=args,

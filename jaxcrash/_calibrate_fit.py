@@ -24,7 +24,7 @@ fitted parameters (not on which), so fits of the same targets share it. The opti
 loss as a JAX function with a custom VJP (gradient J^T r) evaluated on the host through
 `jax.pure_callback`: optax traces the objective twice (its L-BFGS step and its line search),
 and the solver is compiled once rather than in each. `gradient = "reverse"` takes d loss / dz
-by reverse mode instead (diffrax's recursive checkpointing), for comparison.
+by reverse mode instead (the settings' adjoint, `SolverSettings.adjoint`), for comparison.
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def _values_and_jacobian(p_fit, inputs, layout):
 
 @eqx.filter_jit
 def _loss_and_gradient_reverse(p_fit, target, sigma, inputs, layout):
-    """(0.5 sum r^2, d/d p_fit) by reverse-mode AD (diffrax's checkpointed adjoint)."""
+    """(0.5 sum r^2, d/d p_fit) by reverse-mode AD (the settings' adjoint)."""
 
     def loss(p):
         r = (_model_values(p, inputs, layout) - target) / sigma

@@ -92,13 +92,15 @@ class SolverSettings(eqx.Module):
       with respect to M4's mass at 56 km/h, 2.5 V: 3.8e-2 relative error against 5.5e-4 for
       the default; `benchmarks/README.md`).
     - `adjoint`: how reverse-mode gradients are taken, a diffrax adjoint. None (default): the
-      engine's `jaxcrash.StoredStepsAdjoint()` (`jaxcrash._adjoint`): the forward pass stores
-      the accepted steps and the backward pass goes back over them one step at a time (about
-      3.3-4.5x the forward pass for a batch-mean peak, where diffrax's recursive checkpointing,
-      `diffrax.RecursiveCheckpointAdjoint()`, takes 4.5-6.8x; `benchmarks/README.md`). Solves
-      it does not cover (saved histories, other solvers) go to the recursive checkpointing. A
-      differentiated solve has room for at least 1,024 steps (a single scenario for
-      `max_steps`); beyond that its lanes are flagged as having hit the step limit.
+      engine's `jaxcrash.StoredStepsAdjoint()` (`jaxcrash._adjoint`). For peak solves of
+      ensembles of 1,024 lanes or more, its forward pass stores the accepted steps and its
+      backward pass goes back over them one step at a time: a batch-mean peak's gradient cost
+      3.5-4.4x the forward pass at 1,024-4,096 lanes, where diffrax's recursive checkpointing
+      (`diffrax.RecursiveCheckpointAdjoint()`) took 5.2-6.8x (`benchmarks/README.md`).
+      Smaller ensembles, where the recursive checkpointing is faster, and the solves the
+      adjoint does not cover (saved histories, other solvers) go to the recursive
+      checkpointing. Such a differentiated solve has room for at least 1,024 steps (a single
+      scenario: `max_steps`); beyond that its lanes are flagged as having hit the step limit.
     """
 
     solver: dfx.AbstractSolver | None = None

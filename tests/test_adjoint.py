@@ -18,6 +18,8 @@ KMH = 1.0 / 3.6
 SPEEDS = jnp.array([20.0, 56.0, 100.0]) * KMH
 VOLTAGES = jnp.array([2.5, 0.0, 1.2])
 CHECKPOINTED = jc.SolverSettings(adjoint=dfx.RecursiveCheckpointAdjoint())
+# The adjoint takes ensembles of 1,024 lanes and more by default; these tests use 3.
+STORED = jc.SolverSettings(adjoint=jc.StoredStepsAdjoint(from_lanes=1))
 PEAK_FIELDS = ("deceleration_ms2", "displacement_m", "force_N", "mr_work_J", "mr_energy_paper_J")
 TIME_FIELDS = ("deceleration_time_s", "displacement_time_s", "force_time_s")
 
@@ -53,7 +55,7 @@ def test_gradients_agree_with_recursive_checkpointing(model):
     # Every differentiable output: the peaks, their times, the final energies and the energy
     # balance (the invariant's largest drift).
     weights = _weights(model, PEAK_FIELDS + TIME_FIELDS + ("energy_balance_residual",))
-    stored = _gradient(model, jc.SolverSettings(), weights)
+    stored = _gradient(model, STORED, weights)
     checkpointed = _gradient(model, CHECKPOINTED, weights)
     a, b = stored.params(), checkpointed.params()
     scale = max(abs(v) for v in b.values())
@@ -68,7 +70,7 @@ def test_gradients_agree_with_recursive_checkpointing(model):
 
 def test_gradient_matches_central_differences_over_a_batch():
     model = jc.ProposedModel()
-    settings = jc.SolverSettings(rtol=1e-9, atol=1e-11)
+    settings = jc.SolverSettings(rtol=1e-9, atol=1e-11, adjoint=STORED.adjoint)
 
     def mean_peak(m):
         return jnp.mean(jc.peaks(m, SPEEDS, VOLTAGES, settings=settings).deceleration_ms2[:, 3])
@@ -84,22 +86,27 @@ def test_gradient_matches_central_differences_over_a_batch():
 
 
 def test_other_solves_fall_back_to_recursive_checkpointing():
-    # A saved history (`simulate`) is not a peak solve: the adjoint hands it to diffrax's
-    # recursive checkpointing, so both settings give the same derivative to the last bit.
+    # A saved history (`simulate`) is not a peak solve, and by default a small ensemble is
+    # not taken either: the adjoint hands both to diffrax's recursive checkpointing, so the
+    # settings give the same derivative to the last bit.
     model = jc.ProposedModel()
     ts = jnp.linspace(0.0, 0.05, 11)
 
     def final_crush(m, settings):
         return jnp.sum(jc.simulate(m, SPEEDS, VOLTAGES, times=ts, settings=settings).x[:, -1, 3])
 
-    a = eqx.filter_grad(final_crush)(model, jc.SolverSettings())
-    b = eqx.filter_grad(final_crush)(model, CHECKPOINTED)
-    assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    def mean_peak(m, settings):
+        return jnp.mean(jc.peaks(m, SPEEDS, VOLTAGES, settings=settings).deceleration_ms2)
+
+    for fn, ours in ((final_crush, STORED), (mean_peak, jc.SolverSettings())):
+        a = eqx.filter_grad(fn)(model, ours)
+        b = eqx.filter_grad(fn)(model, CHECKPOINTED)
+        assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
 def test_a_differentiated_solve_past_its_stored_steps_is_flagged():
     model = jc.ProposedModel()
-    settings = jc.SolverSettings(adjoint=jc.StoredStepsAdjoint(max_stored_steps=30))
+    settings = jc.SolverSettings(adjoint=jc.StoredStepsAdjoint(max_stored_steps=30, from_lanes=1))
     assert np.all(np.asarray(jc.peaks(model, SPEEDS, VOLTAGES, settings=settings).status) == 0)
 
     def status(m):
@@ -111,8 +118,26 @@ def test_a_differentiated_solve_past_its_stored_steps_is_flagged():
     assert np.all(np.asarray(flagged) == STATUS_MAX_STEPS)
 
 
-def test_bad_capacity_is_one_clear_error():
+def test_bad_settings_are_one_clear_error():
     with pytest.raises(
         ValueError, match=r"^max_stored_steps 0 is invalid: must be an integer >= 1$"
     ):
         jc.StoredStepsAdjoint(max_stored_steps=0)
+    with pytest.raises(ValueError, match=r"^from_lanes 2.5 is invalid: must be an integer >= 1$"):
+        jc.StoredStepsAdjoint(from_lanes=2.5)
+
+
+def test_recomputing_the_model_and_several_ensembles_give_the_same_gradient():
+    # The backward pass with the model recomputed (the default from 2,048 lanes on), over a
+    # batch cut into two ensembles, against recursive checkpointing of the same ensembles.
+    model = jc.ProposedModel()
+    weights = _weights(model, PEAK_FIELDS)
+    recomputed = jc.SolverSettings(
+        chunk_size=2, adjoint=jc.StoredStepsAdjoint(recompute_model=True, from_lanes=1)
+    )
+    a = _gradient(model, recomputed, weights).params()
+    b = _gradient(model, jc.SolverSettings(chunk_size=2, adjoint=CHECKPOINTED.adjoint), weights)
+    b = b.params()
+    scale = max(abs(v) for v in b.values())
+    for name in b:
+        assert abs(a[name] - b[name]) <= 1e-6 * abs(b[name]) + 1e-9 * scale, name
