@@ -689,7 +689,8 @@ def main():
                 f"| {g['forward_s']:.3f} | 1.0x | | {g['compile_s']['forward']:.1f} |"
             ),
             (
-                f"| {g['n']:,} | reverse-mode gradient of it (the engine's `StoredStepsAdjoint`) "
+                f"| {g['n']:,} | reverse-mode gradient of it (the default adjoint, "
+                "`StoredStepsAdjoint`; recursive checkpointing below 1,024 lanes) "
                 f"| {g['reverse_s']:.3f} | {g['reverse_s'] / g['forward_s']:.1f}x "
                 f"| {min(g['round_ratios']):.1f}-{max(g['round_ratios']):.1f}x "
                 f"| {g['compile_s']['reverse']:.1f} |"
