@@ -245,14 +245,21 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
     import numpy as np
 
     import jaxcrash as jc
+    from jaxcrash._adjoint import STORED_FROM_LANES
 
     speeds, volts = (jnp.asarray(a) for a in scenarios(n))
     model = jc.ProposedModel()
 
     chosen = jc.SolverSettings(**(settings or {}))
 
-    def mean_peak(m):
-        return jnp.mean(jc.peaks(m, speeds, volts, settings=chosen).deceleration_ms2[:, 3])
+    def mean_peak_with(solver_settings):
+        def mean_peak(m):
+            peaks = jc.peaks(m, speeds, volts, settings=solver_settings)
+            return jnp.mean(peaks.deceleration_ms2[:, 3])
+
+        return mean_peak
+
+    mean_peak = mean_peak_with(chosen)
 
     forward_settings = dataclasses.replace(chosen, adjoint=dfx.ForwardMode())
     # every differentiable parameter (the MR voltage range is a static setting)
@@ -266,9 +273,7 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         return jnp.concatenate([p.displacement_m, p.deceleration_ms2, forces], axis=-1)
 
     checkpointed = dataclasses.replace(chosen, adjoint=dfx.RecursiveCheckpointAdjoint())
-
-    def mean_peak_checkpointed(m):
-        return jnp.mean(jc.peaks(m, speeds, volts, settings=checkpointed).deceleration_ms2[:, 3])
+    mean_peak_checkpointed = mean_peak_with(checkpointed)
 
     calls = {
         "forward": (eqx.filter_jit(mean_peak), model),
@@ -306,6 +311,7 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
         "reverse_s": rev,
         "jacfwd_s": jac,
         "reverse_checkpointed_s": best["reverse_checkpointed"],
+        "stored_from_lanes": STORED_FROM_LANES,
         "gradient_agreement": agreement,
         "round_ratios": round_ratios,
         "compile_s": {key: first[key] - best[key] for key in first},
@@ -690,7 +696,8 @@ def main():
             ),
             (
                 f"| {g['n']:,} | reverse-mode gradient of it (the default adjoint, "
-                "`StoredStepsAdjoint`; recursive checkpointing below 1,024 lanes) "
+                f"`StoredStepsAdjoint`; recursive checkpointing below "
+                f"{g['stored_from_lanes']:,} lanes) "
                 f"| {g['reverse_s']:.3f} | {g['reverse_s'] / g['forward_s']:.1f}x "
                 f"| {min(g['round_ratios']):.1f}-{max(g['round_ratios']):.1f}x "
                 f"| {g['compile_s']['reverse']:.1f} |"

@@ -252,7 +252,7 @@ def _stored_steps_loop_bwd(
     g_start_peak = jnp.where(tracked.time <= t0, g_value, 0.0)
     _, start_vjp = jax.vjp(lambda y, d: start_of_step(y, t0, d), y0, diff)
     g_y0_start, g_diff_start = start_vjp((g_f0, g_q0 + g_start_peak, g_dq0))
-    g_args, g_terms = jtu.tree_map(lambda *g: sum(g), g_diff, g_diff_start)
+    g_args, g_terms = jtu.tree_map(jnp.add, g_diff, g_diff_start)
     return g_y0 + g_y_start + g_y0_start, g_args, g_terms
 
 

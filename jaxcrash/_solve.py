@@ -95,8 +95,8 @@ class SolverSettings(eqx.Module):
       engine's `jaxcrash.StoredStepsAdjoint()` (`jaxcrash._adjoint`). For peak solves of
       ensembles of 1,024 lanes or more, its forward pass stores the accepted steps and its
       backward pass goes back over them one step at a time: a batch-mean peak's gradient cost
-      3.5-4.4x the forward pass at 1,024-4,096 lanes, where diffrax's recursive checkpointing
-      (`diffrax.RecursiveCheckpointAdjoint()`) took 5.2-6.8x (`benchmarks/README.md`).
+      3.4-4.4x the forward pass at 1,024-4,096 lanes, where diffrax's recursive checkpointing
+      (`diffrax.RecursiveCheckpointAdjoint()`) took 4.7-6.8x (`benchmarks/README.md`).
       Smaller ensembles, where the recursive checkpointing is faster, and the solves the
       adjoint does not cover (saved histories, other solvers) go to the recursive
       checkpointing. Such a differentiated solve has room for at least 1,024 steps (a single
