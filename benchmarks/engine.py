@@ -323,9 +323,9 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
 
 def cli_startup(rounds: int = 3) -> dict:
     """Wall times [s] of `jaxcrash simulate` in a new process, `rounds` rounds of: cold (an
-    empty cache folder, so the programs shipped with the package are compiled), with the cache
-    filled by that run, and with the cache turned off (traced and compiled, as a first run
-    without shipped programs); and of `import jaxcrash`. The cases are taken in turn, so that
+    empty cache folder: traced and compiled), with the cache filled by that run (stored
+    programs and JAX's compilation cache), and with the cache turned off; and of
+    `import jaxcrash`. The cases are taken in turn, so that
     a slow phase of the machine does not fall on one case only. {case: [seconds per round]}."""
     import tempfile
 
@@ -340,7 +340,7 @@ def cli_startup(rounds: int = 3) -> dict:
 
     for _ in range(rounds):
         with tempfile.TemporaryDirectory() as cache:
-            for label, value in (("cold (shipped programs)", cache), ("cached", cache)):
+            for label, value in (("cold (empty cache)", cache), ("cached", cache)):
                 timed(label, cmd, dict(os.environ, JAXCRASH_CACHE=value))
         timed("cache off", cmd, dict(os.environ, JAXCRASH_CACHE="0"))
         timed("import jaxcrash", [sys.executable, "-c", "import jaxcrash"], dict(os.environ))

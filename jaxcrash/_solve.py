@@ -264,11 +264,10 @@ _run_small_finish = eqx.filter_jit(_finish_chunk, compiler_options=SMALL_ENSEMBL
 class StagedChunk(NamedTuple):
     """A chunk function in two stages: `finish(lane_inputs, shared, solve(lane_inputs,
     shared))`. Outside a trace on one device the stages are two programs, stored apart and
-    compiled at once on two cores (`jaxcrash._program_store.stored_stages`): a one-scenario
-    `peaks_and_crash_metrics` compiles its solve in about 2 s and its metrics in 0.5 s on a
-    2-core machine, 2.6-2.8 s as one program. (The two programs' results differ from one
-    program's in the last bits, so with the store off the stages are two programs too.)
-    Inside a trace, or across devices, they are one program, as any chunk function."""
+    compiled one after the other (`jaxcrash._program_store.stored_stages`). Two programs'
+    results differ from one program's in the last bits, so with the store off the stages are
+    the same two programs, and a result does not depend on the cache. Inside a trace, or
+    across devices, they are one program, as any chunk function."""
 
     solve: Callable
     finish: Callable

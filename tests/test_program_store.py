@@ -1,5 +1,6 @@
 """The program store (`jaxcrash._program_store`): an untraced one-device call is exported once,
-reused by later calls and processes with the same results, and never trusted blindly."""
+reused by later calls and processes with the same results, and nothing read back is trusted
+blindly: no pickle, a file of another call or a damaged one is refused and made again."""
 
 import json
 import os
@@ -19,31 +20,28 @@ KMH = 1 / 3.6
 
 @pytest.fixture
 def store_in(tmp_path, monkeypatch):
-    """An empty store in `tmp_path`, with nothing compiled in memory, fresh counts, no shipped
-    programs (`tmp_path / "shipped"`) and an empty XLA compilation cache beside it (as a first
-    run has: an executable is stored only where XLA compiled it, not where it came from that
-    cache)."""
+    """An empty store in `tmp_path`, with nothing compiled in memory and fresh counts, and an
+    empty XLA compilation cache beside it (as a first run has), keyed as jaxcrash keys it."""
     from jax.experimental.compilation_cache import compilation_cache
+
+    from jaxcrash import _xla_cache
 
     monkeypatch.setenv("JAXCRASH_CACHE", str(tmp_path))
     monkeypatch.setattr(store, "_compiled", type(store._compiled)())
+    monkeypatch.setattr(store, "_keys", {})
     monkeypatch.setattr(store, "counts", type(store.counts)())
     monkeypatch.setattr(store, "_failed", set())
-    monkeypatch.setattr(store, "SHIPPED_DIR", tmp_path / "shipped")  # none, unless a test adds
     previous = jax.config.jax_compilation_cache_dir
     compilation_cache.reset_cache()
+    assert _xla_cache.install(str(tmp_path / "xla"))
     jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
     yield tmp_path / "programs"
     compilation_cache.reset_cache()
     jax.config.update("jax_compilation_cache_dir", previous)
 
 
-def _programs(folder, suffix=".jaxprogram"):
-    return sorted(folder.glob(f"*{suffix}")) if folder.exists() else []
-
-
-def _executables(folder):
-    return _programs(folder, ".jaxexe")
+def _programs(folder):
+    return sorted(folder.glob("*.jaxprogram")) if folder.exists() else []
 
 
 def _same(a, b):
@@ -65,34 +63,29 @@ def test_a_call_is_exported_once_then_reused_with_identical_results(store_in, mo
     # Other values of the same shapes: the same program, from memory.
     other = jc.peaks(model, 40 * KMH, 1.0)
     assert store.counts["reused"] == 1 and len(_programs(store_in)) == 1
-    # A new process's view: nothing compiled in memory, the executable read from the store.
-    assert len(_executables(store_in)) == 1
-    store._compiled.clear()
+    # A new process's view: nothing compiled in memory, the program read from the store.
+    store.clear_memory()
     again = jc.peaks(model, 56 * KMH, 2.5)
-    assert store.counts["executable"] == 1 and store.counts["exported"] == 1
+    assert store.counts["loaded"] == 1 and store.counts["exported"] == 1
     _same(again, first)
-    # Without the executable (as on another machine): compiled from the stored program.
-    store._compiled.clear()
-    _executables(store_in)[0].unlink()
-    from_program = jc.peaks(model, 56 * KMH, 2.5)
-    assert store.counts["loaded"] == 1 and len(_executables(store_in)) == 1
-    _same(from_program, first)
     _same(_unstored(monkeypatch, jc.peaks, model, 56 * KMH, 2.5), first)
     _same(_unstored(monkeypatch, jc.peaks, model, 40 * KMH, 1.0), other)
 
 
-def test_code_from_the_compilation_cache_is_never_taken_for_fresh(store_in):
-    """XLA's code loaded from JAX's persistent cache does not serialize whole, so a compile
-    that hit the cache is reported as not fresh (and its executable is not stored)."""
-    x = jax.numpy.linspace(0.0, 1.0, 7)
-    exported = jax.export.export(jax.jit(lambda v: jax.numpy.sin(v) * 3.0))(x)
-    programs = [(exported, [x])]
-    _, first = store._compile(programs, None, fresh=False)
-    _, again = store._compile(programs, None, fresh=False)
-    _, bypassed = store._compile(programs, None, fresh=True)
-    # Two at once (two threads), both from the cache: not fresh.
-    _, mixed = store._compile(programs * 2, None, fresh=False)
-    assert (first, again, bypassed, mixed) == (True, False, True, False)
+def test_a_stored_file_is_a_header_and_jax_exports_own_bytes(store_in):
+    """No pickle: the file is the format line, a JSON header naming the key it was stored
+    under, the program's digest and its output node types (jaxcrash's own), then the bytes
+    of `jax.export`'s serialization."""
+    jc.peaks(jc.ProposedModel(), 56 * KMH, 2.5)
+    (path,) = _programs(store_in)
+    data = path.read_bytes()
+    assert data.startswith(store.MAGIC)
+    line, _, program = data[len(store.MAGIC) :].partition(b"\n")
+    header = json.loads(line)
+    assert header["key"] == path.stem and header["format"] == store.FORMAT
+    assert all(name.startswith("jaxcrash.") for name in header["node_types"])
+    assert jax.export.deserialize(bytearray(program)).in_avals
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
 
 
 def test_what_changes_the_program_changes_the_key(store_in):
@@ -105,48 +98,85 @@ def test_what_changes_the_program_changes_the_key(store_in):
     assert store.counts["exported"] == 5 and len(_programs(store_in)) == 5
 
 
-def test_a_damaged_program_is_replaced(store_in, caplog):
+def _recomputed_after(store_in, caplog, change):
+    """Results of a peak solve whose stored program was changed by `change(path)` in a "new
+    process" (memory cleared), with the warnings logged; the stored program is refused,
+    removed and made again, and the results are those of the first solve."""
     model = jc.ProposedModel()
     expected = jc.peaks(model, 56 * KMH, 2.5)
+    exported = store.counts["exported"]
     (path,) = _programs(store_in)
-    path.write_bytes(b"not a program")
-    _executables(store_in)[0].unlink()
-    store._compiled.clear()
+    change(path)
+    store.clear_memory()
     with caplog.at_level("WARNING", logger=store.__name__):
         got = jc.peaks(model, 56 * KMH, 2.5)
-    assert "does not load" in caplog.text
-    assert store.counts["exported"] == 2 and path.stat().st_size > 1000
     _same(got, expected)
+    assert store.counts["refused"] == 1 and store.counts["exported"] == exported + 1
+    assert _programs(store_in) == [path] and path.read_bytes().startswith(store.MAGIC)
+    return caplog.text
 
 
-def test_a_damaged_executable_is_never_run_and_is_replaced(store_in, caplog):
-    """Flipped bytes inside the compressed machine code fail its SHA-256 before XLA sees them:
-    the call is compiled again from the stored program, and the executable replaced."""
+def test_a_damaged_program_is_replaced(store_in, caplog):
+    assert "not a stored program" in _recomputed_after(
+        store_in, caplog, lambda path: path.write_bytes(b"not a program")
+    )
+
+
+def test_flipped_bytes_in_a_program_fail_its_digest(store_in, caplog):
+    def flip(path):
+        data = bytearray(path.read_bytes())
+        data[-100] ^= 0xFF
+        path.write_bytes(bytes(data))
+
+    assert "SHA-256" in _recomputed_after(store_in, caplog, flip)
+
+
+class _Payload:
+    """A pickle that would create `marker` when unpickled."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_malicious_pickle_in_the_store_does_not_run(store_in, caplog, tmp_path):
     import pickle
-    import zlib
 
-    model = jc.ProposedModel()
-    expected = jc.peaks(model, 56 * KMH, 2.5)
-    (path,) = _executables(store_in)
-    payload = pickle.loads(path.read_bytes())
-    code = bytearray(zlib.decompress(payload["executable"]))
-    code[len(code) // 2] ^= 0xFF
-    payload["executable"] = zlib.compress(bytes(code))
-    path.write_bytes(pickle.dumps(payload))
-    store._compiled.clear()
-    with caplog.at_level("WARNING", logger=store.__name__):
-        got = jc.peaks(model, 56 * KMH, 2.5)
-    assert "SHA-256" in caplog.text
-    assert store.counts["loaded"] == 1 and store.counts["executable"] == 0
-    _same(got, expected)
-    store._compiled.clear()
-    _same(jc.peaks(model, 56 * KMH, 2.5), expected)
-    assert store.counts["executable"] == 1  # the replacement
+    marker = tmp_path / "pwned"
+    text = _recomputed_after(
+        store_in, caplog, lambda path: path.write_bytes(pickle.dumps(_Payload(marker)))
+    )
+    assert not marker.exists() and "not a stored program" in text
+
+
+def test_a_valid_program_of_another_call_under_this_name_is_refused(store_in, caplog):
+    """The program of a base-model solve copied over the proposed model's: its header names
+    another key, so it is refused and the proposed model's program made again."""
+    base = jc.BaseModel()
+    jc.peaks(base, 56 * KMH, 0.0)
+    (foreign,) = _programs(store_in)
+    foreign_bytes = foreign.read_bytes()
+    foreign.unlink()
+    text = _recomputed_after(store_in, caplog, lambda path: path.write_bytes(foreign_bytes))
+    assert "another call" in text
+
+
+def test_a_program_naming_a_node_type_outside_jaxcrash_is_refused(store_in, caplog):
+    def retarget(path):
+        data = path.read_bytes()
+        line, _, program = data[len(store.MAGIC) :].partition(b"\n")
+        header = json.loads(line)
+        header["node_types"] = ["os:system"]
+        path.write_bytes(store.MAGIC + json.dumps(header).encode() + b"\n" + program)
+
+    assert "not jaxcrash's" in _recomputed_after(store_in, caplog, retarget)
 
 
 def test_executables_with_custom_calls_a_new_process_cannot_prepare_are_not_stored():
-    """Only LAPACK's custom calls are prepared before a stored executable runs; any other
-    would find its function table empty in a new process, so no executable is made."""
+    """Only LAPACK's custom calls are prepared before a stored program's call is compiled;
+    any other would find its function table empty in a new process, so it is not stored."""
     a, b = np.eye(3) * 2.0, np.ones(3)
     solve = jax.export.export(jax.jit(jax.numpy.linalg.solve))(a, b)
     targets = store._custom_calls(solve)
@@ -193,8 +223,8 @@ def _twice_in_new_processes(script: str, store_in):
 
 
 def test_a_new_process_reuses_the_program_without_tracing(store_in):
-    """A second process loads the stored executable (no trace of the solve, no compilation)
-    and gives the first process's answer. It never imports diffrax: `import jaxcrash` leaves
+    """A second process loads the stored program (no trace of the solve; XLA's compilation
+    from JAX's persistent cache) and gives the first process's answer. It never imports diffrax: `import jaxcrash` leaves
     it until a solve is traced (`jaxcrash._solve`), and the first process needs it for that."""
     script = (
         "import json, sys, jaxcrash as jc; from jaxcrash import _program_store as s; "
@@ -205,15 +235,16 @@ def test_a_new_process_reuses_the_program_without_tracing(store_in):
     )
     runs = [json.loads(run.stdout) for run in _twice_in_new_processes(script, store_in)]
     assert runs[0]["counts"] == {"exported": 1}
-    assert runs[1]["counts"] == {"executable": 1}
+    assert runs[1]["counts"] == {"loaded": 1}
     assert runs[1]["peak"] == runs[0]["peak"] and runs[1]["mr"] == runs[0]["mr"]
     assert runs[0]["diffrax"] == [False, True] and runs[1]["diffrax"] == [False, False]
 
 
-def test_a_stored_executable_with_lapack_calls_runs_in_a_new_process(store_in):
+def test_a_stored_program_with_lapack_calls_runs_in_a_new_process(store_in):
     """A linear solve calls LAPACK through jaxlib's function table, which a new process fills
-    in only when it lowers a solve. A process that loads the stored executable instead must
-    fill it in first (without that, the call crashes the process)."""
+    in only when it lowers a solve. A process that compiles the call of a stored program
+    instead (its executable from JAX's cache) must fill it in first (without that, the call
+    crashes the process)."""
     script = (
         "import json, numpy as np, jax, jaxcrash; from jaxcrash import _program_store as s; "
         "a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]); "
@@ -222,7 +253,7 @@ def test_a_stored_executable_with_lapack_calls_runs_in_a_new_process(store_in):
         "print(json.dumps({'counts': dict(s.counts), 'x': np.asarray(x).tolist()}))"
     )
     first, second = (json.loads(run.stdout) for run in _twice_in_new_processes(script, store_in))
-    assert first["counts"] == {"exported": 1} and second["counts"] == {"executable": 1}
+    assert first["counts"] == {"exported": 1} and second["counts"] == {"loaded": 1}
     a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]])
     np.testing.assert_allclose(second["x"], np.linalg.solve(a, [1.0, 2.0, 3.0]), rtol=1e-14)
     assert second["x"] == first["x"]
@@ -242,87 +273,17 @@ def test_a_call_that_cannot_be_exported_runs_unstored_and_is_not_retried(store_i
     assert store.counts["failed"] == 1 and not _programs(store_in)
 
 
-def test_a_shipped_program_serves_a_first_run_and_is_copied_to_the_store(store_in, caplog):
-    """A program that came with the package serves a call the user's store has not seen, with
-    the exported program's results, and the store keeps its own copy. A damaged shipped
-    program is passed over (the call is exported again), and never removed."""
-    model = jc.ProposedModel()
-    expected = jc.peaks(model, 56 * KMH, 2.5)
-    (program,) = _programs(store_in)
-    shipped = store.SHIPPED_DIR
-    shipped.mkdir()
-    program.rename(shipped / program.name)
-    for path in _executables(store_in):
-        path.unlink()
-    store._compiled.clear()
-    _same(jc.peaks(model, 56 * KMH, 2.5), expected)
-    assert store.counts["shipped"] == 1 and store.counts["exported"] == 1
-    assert [p.read_bytes() for p in _programs(store_in)] == [(shipped / program.name).read_bytes()]
-
-    (shipped / program.name).write_bytes(b"not a program")
-    program.unlink()
-    for path in _executables(store_in):
-        path.unlink()
-    store._compiled.clear()
-    with caplog.at_level("WARNING", logger=store.__name__):
-        _same(jc.peaks(model, 56 * KMH, 2.5), expected)
-    assert "does not load" in caplog.text
-    assert store.counts["exported"] == 2 and store.counts["shipped"] == 1
-    assert (shipped / program.name).read_bytes() == b"not a program"
-
-
-def test_the_shipped_programs_are_current():
-    """Each of the package's shipped calls (`jaxcrash._shipped_programs.CALLS`), run as a
-    command with an empty cache, finds its program shipped: the programs were made from these
-    sources. After a change to the package, run `python -m jaxcrash._shipped_programs`."""
-    from jaxcrash import _shipped_programs as shipped
-
-    made_with, installed = shipped.shipped_versions(), shipped.library_versions()
-    if made_with and made_with != installed:
-        pytest.skip(f"shipped programs made with {made_with}, installed {installed}")
-    script = (
-        "import json, sys; from jaxcrash import cli, _program_store as s; "
-        "code = cli.main(sys.argv[1:]); print(json.dumps({'code': code, 'counts': s.counts}))"
-    )
-    for call in shipped.CALLS:
-        with tempfile.TemporaryDirectory() as cache:
-            run = subprocess.run(
-                [sys.executable, "-c", script, *call],
-                env=dict(os.environ, JAXCRASH_CACHE=cache),
-                capture_output=True,
-                text=True,
-                check=False,
-            )
-        assert run.returncode == 0, run.stderr[-2000:]
-        result = json.loads(run.stdout.splitlines()[-1])
-        assert result["code"] == 0
-        counts = result["counts"]
-        assert counts.get("shipped") and set(counts) == {"shipped", "loaded"}, (
-            f"`jaxcrash {' '.join(call)}` found no current shipped program "
-            f"({result['counts']}): run `python -m jaxcrash._shipped_programs`"
-        )
-
-
-def test_staged_calls_are_stored_apart_compiled_together_and_match_one_program(
-    store_in, monkeypatch
-):
+def test_staged_calls_are_stored_apart_and_match_one_program(store_in, monkeypatch):
     """`peaks_and_crash_metrics` runs as two stages (`jaxcrash._solve.StagedChunk`): the solve
-    and the metrics are two stored programs, compiled at once; a later call finds both
-    executables (the metrics' key, made from the solve's output types, is the same whether
-    the solve was compiled or loaded), and the results are those of one program (the store
-    off)."""
+    and the metrics are two stored programs; a later process finds both (the metrics' key,
+    made from the solve's output types, is the same whether the solve was compiled or
+    loaded), and the results are those of the store off."""
     model = jc.ProposedModel()
     first = jc.peaks_and_crash_metrics(model, 35 * KMH, 2.5)
-    assert store.counts["exported"] == 2
-    assert len(_programs(store_in)) == 2 and len(_executables(store_in)) == 2
-    store._compiled.clear()
+    assert store.counts["exported"] == 2 and len(_programs(store_in)) == 2
+    store.clear_memory()
     _same(jc.peaks_and_crash_metrics(model, 35 * KMH, 2.5), first)
-    assert store.counts["executable"] == 2 and store.counts["exported"] == 2
-    store._compiled.clear()
-    for path in _executables(store_in):
-        path.unlink()
-    _same(jc.peaks_and_crash_metrics(model, 35 * KMH, 2.5), first)
-    assert store.counts["loaded"] == 2 and len(_executables(store_in)) == 2
+    assert store.counts["loaded"] == 2 and store.counts["exported"] == 2
     _same(_unstored(monkeypatch, jc.peaks_and_crash_metrics, model, 35 * KMH, 2.5), first)
 
 
@@ -339,18 +300,3 @@ def test_a_stage_that_cannot_be_exported_runs_every_stage_unstored(store_in):
         )
         np.testing.assert_array_equal(out, 2.0 * (np.arange(3.0) + 1.0))
     assert store.counts["failed"] == 1 and store.counts["exported"] == 1
-
-
-def test_making_the_shipped_programs(tmp_path):
-    """`python -m jaxcrash._shipped_programs` writes one program per stage of each shipped
-    call and the versions they were made with (here into `tmp_path`; where the package's
-    are current, the same files)."""
-    from jaxcrash import _shipped_programs as shipped
-
-    made = shipped.make(tmp_path)
-    assert len(made) == 2 * len(shipped.CALLS)  # a solve and its metrics each
-    versions = dict(line.split() for line in (tmp_path / "VERSIONS").read_text().splitlines())
-    assert versions == shipped.library_versions()
-    if shipped.shipped_versions() == versions:
-        names = sorted(p.name for p in shipped.SHIPPED_DIR.glob("*.jaxprogram"))
-        assert sorted(p.name for p in made) == names
