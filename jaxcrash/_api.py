@@ -20,9 +20,11 @@ from ._crash_metrics import (
     ASI_WINDOW_S,
     CLIP_WINDOW_S,
     CrashMetrics,
+    check_metrics_t_end,
     crash_metrics_from_histories,
     window_samples,
 )
+from ._bounds import MAX_POINTS, MAX_POINTS_WHY, check_count
 from ._inputs import check_t_end, prepare
 from ._lanes import model_axes
 from ._metrics import (
@@ -152,14 +154,16 @@ def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
 
 
 def _check_n_points(n_points) -> None:
-    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool) or n_points < 2:
+    if not isinstance(n_points, (int, np.integer)) or isinstance(n_points, bool):
         raise ValueError(f"n_points {n_points!r} is invalid: must be an integer >= 2")
+    check_count("n_points", int(n_points), MAX_POINTS, MAX_POINTS_WHY, minimum=2)
 
 
 def _check_times(times) -> np.ndarray:
     times = np.asarray(times, dtype=float)
     if times.ndim != 1 or times.size < 2:
         raise ValueError(f"times of shape {times.shape} are invalid: need a 1-D array of >= 2")
+    check_count("the number of times", times.size, MAX_POINTS, MAX_POINTS_WHY, minimum=2)
     if not np.all(np.isfinite(times)) or times[0] < 0 or np.any(np.diff(times) <= 0):
         raise ValueError("times are invalid: need finite, strictly increasing values from >= 0 s")
     return times
@@ -240,8 +244,9 @@ def simulate(
 ) -> Trajectory:
     """Time histories of a crash on `n_points` equally spaced times over [0, t_end].
 
-    Arguments as for `peaks`; `n_points` (>= 2) sets the output grid (the solver's steps land
-    on every output time, so no interpolation is involved). `times`: explicit output times [s]
+    Arguments as for `peaks`; `n_points` (2-10,000, `jaxcrash._bounds.MAX_POINTS`) sets the
+    output grid (the solver's steps land on every output time, so no interpolation is
+    involved). `times`: explicit output times [s]
     instead (1-D, strictly increasing, from >= 0; the solve then ends at the last one and
     `t_end` is ignored), e.g. a measured pulse's sample times. Returns a `Trajectory`:
     displacements, velocities and accelerations of the four masses, the MR internal variables,
@@ -270,6 +275,8 @@ def _metrics_inputs(model, speed, voltage, t_end, n_points, settings):
     sizes in grid intervals), settings, batch shape); ensembles of at most
     `CRASH_METRICS_CHUNK` lanes unless `settings.chunk_size` says otherwise."""
     _check_n_points(n_points)
+    if not isinstance(t_end, jax.core.Tracer):  # the range the windows below need
+        check_metrics_t_end(check_t_end(t_end), int(n_points))
     windows = tuple(  # from the Python t_end: under jit, prepare's t_end is traced
         window_samples(check_t_end(t_end), int(n_points), w) for w in (CLIP_WINDOW_S, ASI_WINDOW_S)
     )
@@ -305,6 +312,12 @@ def crash_metrics(
     ensembles of at most 512 lanes unless
     `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
+
+    **Raises** `ValueError` (before any solve) for invalid inputs, among them a `t_end`
+    outside `jaxcrash._crash_metrics.t_end_range(n_points)` (0.05 s <= t_end < 3.6 s on the
+    default 601 points). A lane that succeeded keeps NaN in a metric that is undefined for
+    it (`time_to_stop_s`: no stop before t_end; `olc_ms2`: no complete free flight and
+    restraint before t_end; `jaxcrash._crash_metrics.UNDEFINED_REASONS`).
     """
     model, speed, voltage, grid, settings, shape = _metrics_inputs(
         model, speed, voltage, t_end, n_points, settings

@@ -15,7 +15,6 @@ target (target, initial model and fitted model).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import numpy as np
 
 from ._calibrate_config import CalibrationConfig, history_columns
 from ._calibrate_fit import CalibrationResult, fit
+from ._output import atomic_savefig, atomic_write_json, atomic_write_text, check_out_folder
 
 # ---- outputs --------------------------------------------------------------------------------
 
@@ -144,7 +144,7 @@ def plot_loss(result: CalibrationResult, path) -> None:
     ax.set(xlabel="step", ylabel="loss = 0.5 sum r$^2$", title="calibration loss")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -172,22 +172,23 @@ def plot_history(result: CalibrationResult, i: int, path) -> None:
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle(f"{h.csv.name}: {h.speed_kmh:g} km/h, {h.voltage:g} V")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
 def write_outputs(result: CalibrationResult, out) -> list[Path]:
-    """fit.json, fit.md, loss.png and history_<i>.png under `out`; returns the paths."""
-    out = Path(out)
+    """fit.json, fit.md, loss.png and history_<i>.png under `out` (each atomically, fit.json
+    last: it appears only once the others are complete); returns the paths."""
+    out = check_out_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "fit.json", out / "fit.md", out / "loss.png"]
-    written[0].write_text(json.dumps(result.to_json(), indent=2) + "\n")
-    written[1].write_text(markdown(result))
+    atomic_write_text(written[1], markdown(result))
     plot_loss(result, written[2])
     for i in range(len(result.config.histories)):
         path = out / f"history_{i}.png"
         plot_history(result, i, path)
         written.append(path)
+    atomic_write_json(written[0], result.to_json())  # strict JSON: NaN and infinities as null
     return written
 
 
@@ -209,6 +210,7 @@ def summary_line(result: CalibrationResult, out) -> str:
 
 def calibrate(config_path, out, progress=None) -> tuple[CalibrationResult, list[Path]]:
     """Load, fit and write: what `jaxcrash calibrate --config FILE --out DIR` does."""
+    check_out_folder(out)
     config = CalibrationConfig.from_file(config_path)
     result = fit(config, progress=progress)
     return result, write_outputs(result, out)

@@ -5,7 +5,8 @@ Config (TOML; every problem is one `ConfigError` naming the key, before any simu
 
 ```toml
 model = "proposed"            # "base" | "proposed" (default)
-# t_end = 0.3                 # optional: simulated duration for the peak targets [s]
+# t_end = 0.3                 # optional: simulated duration for the peak targets [s],
+#                             #   0.05 s <= t_end < 3.6 s
 # preenergised = false        # optional: MR coil at the applied voltage from t = 0
 [fit."vehicle.M2"]            # one table per fitted parameter, by its group.name
 low = 100.0                   # bounds, in the parameter's SI unit; low < high
@@ -51,9 +52,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._bounds import MAX_POINTS, MAX_POINTS_WHY, check_count
 from ._crash_metrics import CRASH_METRIC_NAMES
 from ._fitting import Bounded
-from ._mc_config import ConfigError, load_toml
+from ._inputs import MAX_SPEED_KMH
+from ._mc_config import ConfigError, config_t_end, load_toml
 from ._sensitivity import metric_names
 from ._solve import SolverSettings
 
@@ -199,7 +202,7 @@ class CalibrationConfig:
         from ._models import BaseModel, ProposedModel
 
         model = BaseModel() if self.model_name == "base" else ProposedModel()
-        self.t_end = _number("t_end", raw.get("t_end", 0.3), positive=True)
+        self.t_end = config_t_end(raw.get("t_end", 0.3))
         self.preenergised = raw.get("preenergised", False)
         if not isinstance(self.preenergised, bool):
             raise ConfigError(f"preenergised {self.preenergised!r} is invalid: true or false")
@@ -307,6 +310,11 @@ class CalibrationConfig:
         if "speed_kmh" not in spec:
             raise ConfigError(f"{key}.speed_kmh is missing: give the impact speed in km/h")
         speed = _number(f"{key}.speed_kmh", spec["speed_kmh"], positive=True)
+        if speed > MAX_SPEED_KMH:
+            raise ConfigError(
+                f"{key}.speed_kmh {speed:g} is invalid: allowed are speeds up to "
+                f"{MAX_SPEED_KMH:g} km/h (the model's validity limit)"
+            )
         voltage = _number(f"{key}.voltage", spec.get("voltage", 0.0))
         window = self.model.voltage_range
         if window is None and voltage != 0.0:
@@ -424,12 +432,10 @@ class CalibrationConfig:
         self.method = spec.get("method", "lbfgs")
         if self.method not in ("lbfgs", "adam"):
             raise ConfigError(f"optimizer.method {self.method!r} is invalid: 'lbfgs' or 'adam'")
-        steps = spec.get("max_steps", 100)
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-            raise ConfigError(
-                f"optimizer.max_steps {steps!r} is invalid: must be a whole number >= 1"
-            )
-        self.max_steps = steps
+        self.max_steps = check_count(
+            "optimizer.max_steps", spec.get("max_steps", 100), 10_000, "optimiser steps", 1,
+            ConfigError,
+        )
         self.gtol = _number("optimizer.gtol", spec.get("gtol", 1e-8), positive=True)
         self.ftol = _number("optimizer.ftol", spec.get("ftol", 1e-12), non_negative=True)
         self.learning_rate = _number(
@@ -473,8 +479,11 @@ def read_history_csv(path: Path, key: str, columns) -> tuple[np.ndarray, np.ndar
                 raise ConfigError(
                     f"{key}: {path.name} line {r + 2}, column {wanted[j]}: {cell!r} is not a number"
                 ) from None
-    if len(values) < 2:
-        raise ConfigError(f"{key}: {path.name} has {len(values)} data row(s): need >= 2")
+    if not 2 <= len(values) <= MAX_POINTS:
+        raise ConfigError(
+            f"{key}: {path.name} has {len(values):,} data row(s): need 2-{MAX_POINTS:,} "
+            f"({MAX_POINTS_WHY})"
+        )
     if not np.all(np.isfinite(values)):
         raise ConfigError(f"{key}: {path.name} holds non-finite values (nan or inf)")
     times = values[:, 0]

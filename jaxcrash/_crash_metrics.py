@@ -13,8 +13,8 @@ acceleration are the vehicle pulse that OLC and ASI are defined on. The **occupa
 
 - `max_crush_m`: maximum dynamic crush, the largest displacement of the body toward the barrier
   (the barrier is rigid and every mass starts at 0, so this is the front-end deformation).
-- `time_to_stop_s`: first time the body's velocity reaches zero (NaN if it does not stop before
-  t_end).
+- `time_to_stop_s`: first time the body's velocity reaches zero (undefined, NaN, if it does not
+  stop before t_end).
 - `rebound_velocity_ms`: largest speed of the body away from the barrier after the stop
   (>= 0 m/s; 0 if it does not rebound).
 - `occupant_clip3ms_ms2`: 3 ms clip of the occupant's deceleration (FMVSS 208 / ECE R94
@@ -23,14 +23,24 @@ acceleration are the vehicle pulse that OLC and ASI are defined on. The **occupa
 - `olc_ms2`: Occupant Load Criterion (Kuebler et al. 2009; Euro NCAP, Full Width and MPDB
   protocols) from the body pulse: a virtual occupant flies freely for 65 mm relative to the
   vehicle, then decelerates at a constant rate so that it comes to the vehicle's velocity
-  after a further 235 mm; that constant deceleration is the OLC [m/s^2] (NaN if the 300 mm
-  are not reached before t_end). For a constant deceleration pulse a it is a * 300 / 235.
+  after a further 235 mm; that constant deceleration is the OLC [m/s^2]. It is undefined
+  (NaN) where the 65 mm free flight or the 300 mm in all are not reached before t_end (at
+  low impact speeds the virtual occupant, flying at the impact speed, does not get 300 mm
+  ahead of the body in the simulated time). For a constant deceleration pulse a it is
+  a * 300 / 235.
 - `asi`: Acceleration Severity Index (EN 1317-1), longitudinal component only: the largest
   50 ms moving average of the body's acceleration divided by 12 g (the lateral and vertical
   terms are zero in a 1-D model).
+
+Undefined is not failed: a lane whose solve succeeded (status 0) keeps NaN in `time_to_stop_s`
+and `olc_ms2` where they are undefined, with the reasons in `UNDEFINED_REASONS`; strict JSON
+outputs write them as `null` (`jaxcrash._jsonout`), and the CLI's table says "undefined" with
+the reason.
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
@@ -43,6 +53,35 @@ OLC_RESTRAINT_M = 0.235
 ASI_WINDOW_S = 0.050
 ASI_LIMIT_X = 12.0 * G
 CLIP_WINDOW_S = 0.003
+
+
+UNDEFINED_REASONS = {
+    "time_to_stop_s": "the body does not stop before t_end",
+    "olc_ms2": "no complete free flight (65 mm) and restraint (235 mm) before t_end",
+}
+
+
+def t_end_range(n_points: int) -> tuple[float, float]:
+    """(lowest, highest) simulated duration [s], lowest <= t_end < highest, for which the crash
+    metrics' grid of `n_points` equally spaced times holds the 50 ms ASI window (t_end >= 50
+    ms) and resolves the 3 ms clip (spacing below 6 ms, i.e. t_end < 6 ms x (n_points - 1)):
+    0.05-3.6 s on the default 601 points."""
+    return ASI_WINDOW_S, 2 * CLIP_WINDOW_S * (n_points - 1)
+
+
+def check_metrics_t_end(t_end: float, n_points: int, name: str = "t_end") -> float:
+    """`t_end` [s] as a float; `ValueError` naming `name` and the range of `t_end_range` where
+    it is outside it (or not a finite number)."""
+    lo, hi = t_end_range(n_points)
+    if isinstance(t_end, bool) or not isinstance(t_end, (int, float)):
+        raise ValueError(f"{name} {t_end!r} is invalid: must be a number of seconds")
+    if not (math.isfinite(t_end) and lo <= t_end < hi):
+        raise ValueError(
+            f"{name} {t_end!r} s is invalid: must satisfy {lo:g} s <= t_end < {hi:g} s "
+            f"(the crash metrics' grid of {n_points} points must hold the 50 ms ASI window "
+            "and resolve the 3 ms clip)"
+        )
+    return float(t_end)
 
 
 def _spacing(t: jax.Array) -> jax.Array:

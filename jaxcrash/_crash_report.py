@@ -3,13 +3,13 @@ kinematics, the stage forces and the energy breakdown over time."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from ._api import peaks_and_crash_metrics, simulate
-from ._crash_metrics import CRASH_METRIC_NAMES, CRASH_METRIC_UNITS, G
+from ._crash_metrics import CRASH_METRIC_NAMES, CRASH_METRIC_UNITS, UNDEFINED_REASONS, G
+from ._output import atomic_savefig, atomic_write_json, atomic_write_text, check_out_folder
 from ._plot import plot_kinematics
 
 KMH = 1.0 / 3.6
@@ -56,7 +56,7 @@ def _plot_forces(trajectory, path: Path, title: str):
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -74,7 +74,7 @@ def _plot_energy(trajectory, path: Path, title: str):
     ax.legend(loc="center right", fontsize="small")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -82,9 +82,9 @@ def crash_report(
     model, speed_kmh: float, voltage: float, out, t_end: float = 0.3, preenergised: bool = False
 ) -> list[Path]:
     """Write `report.md`, `report.json`, `kinematics.png`, `forces.png` and `energy.png`
-    for one crash into `out`; returns the paths."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    for one crash into `out` (each atomically, report.md last); returns the paths. The folder
+    is created only once the crash is simulated (a rejected input leaves none)."""
+    out = check_out_folder(out)
     speed = speed_kmh * KMH
     options = {"t_end": t_end, "preenergised": preenergised}
     p, metrics = peaks_and_crash_metrics(model, speed, voltage, **options)
@@ -105,8 +105,9 @@ def crash_report(
         "energy_J_at_t_end": final,
         "initial_kinetic_energy_J": ke0,
     }
+    out.mkdir(parents=True, exist_ok=True)
     json_path = out / "report.json"
-    json_path.write_text(json.dumps(document, indent=2))
+    atomic_write_json(json_path, document)  # strict JSON: undefined metrics as null
     title = f"{model.name} model, {speed_kmh:g} km/h" + (
         f", {voltage:g} V" if model.name == "proposed" else ""
     )
@@ -115,7 +116,7 @@ def crash_report(
     _plot_forces(trajectory, paths[1], f"stage forces: {title}")
     _plot_energy(trajectory, paths[2], f"where the energy goes: {title}")
     md_path = out / "report.md"
-    md_path.write_text(_markdown(title, document, paths))
+    atomic_write_text(md_path, _markdown(title, document, paths))
     return [md_path, json_path, *paths]
 
 
@@ -156,6 +157,10 @@ def _markdown(title: str, doc: dict, plots: list[Path]) -> str:
     ]
     for name in CRASH_METRIC_NAMES:
         value = m[name]
+        if value is None or not np.isfinite(value):  # undefined for this crash (NaN)
+            reason = UNDEFINED_REASONS.get(name, "not finite")
+            lines.append(f"| {name} | undefined ({reason}) | {CRASH_METRIC_UNITS[name]} |")
+            continue
         extra = f" ({value / G:.1f} g)" if name in ("olc_ms2", "occupant_clip3ms_ms2") else ""
         lines.append(f"| {name} | {value:.4g}{extra} | {CRASH_METRIC_UNITS[name]} |")
     ke0 = doc["initial_kinetic_energy_J"]

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._output import atomic_savefig
+
 G = 9.80665
 
 
@@ -52,7 +54,7 @@ def mr_energy_paper_history(traj) -> np.ndarray:
 def _save(fig, path: Path, title: str):
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     _pyplot().close(fig)
 
 

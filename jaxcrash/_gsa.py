@@ -70,21 +70,30 @@ inputs, metrics, `d[metric]/d[input]`) and `gsa_<metric>.png`.
 
 from __future__ import annotations
 
+import collections
 import csv
-import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ._mc_config import TOP_LEVEL, ConfigError, MonteCarloConfig
-from ._montecarlo import ENSEMBLE, KMH, _finite, check_samples
+from ._bounds import check_count, memory_limit, memory_why
+from ._mc_config import TOP_LEVEL, ConfigError, MonteCarloConfig, result_metrics
+from ._montecarlo import ENSEMBLE, KMH, check_samples
+from ._output import (
+    atomic_open,
+    atomic_write_json,
+    atomic_write_table,
+    atomic_write_text,
+    check_out_folder,
+)
 
 GSA_KEYS = ("metrics", "bootstrap", "confidence")
 GSA_TOP_LEVEL = (TOP_LEVEL - {"sampler", "thresholds"}) | set(GSA_KEYS)
 MIN_SAMPLES = 8
 DEFAULT_BOOTSTRAP = 1000
+BOOTSTRAP_BYTES = 32  # SALib's resampling: bytes per (base sample, resample)
 DEFAULT_CONFIDENCE = 0.95
 _EPS = 1e-15  # unit variates are clipped into (eps, 1 - eps): finite inverse CDFs
 
@@ -162,6 +171,40 @@ class GSAConfig(MonteCarloConfig):
                 'no input varies: give speed_kmh, voltage or a [params."group.name"] '
                 'table a distribution other than "fixed"'
             )
+        self._check_gsa_sizes()
+
+    def _check_sizes(self) -> None:
+        """(The Monte Carlo bound does not apply: `_check_gsa_sizes` bounds N and bootstrap.)"""
+
+    def bytes_per_base_sample(self) -> int:
+        """Memory per base sample N: its D + 2 design runs (unit and mapped inputs, every
+        result column, twice for the tables written) and its gradient lane (one gradient per
+        metric and input, twice), 8 bytes a number."""
+        d, k = len(self.varying), len(self.metrics)
+        columns = 2 + len(self.inputs) + len(result_metrics(self.build_model()))
+        return 8 * ((d + 2) * 2 * (2 * d + columns) + 2 * k * (d + 1))
+
+    def _check_gsa_sizes(self) -> None:
+        """N a power of 2 at most what `MEMORY_BUDGET_BYTES` holds, and `bootstrap` at most
+        what SALib's resampling holds (an (N, bootstrap) index array and three (N, bootstrap)
+        resampled copies: 32 bytes per sample and resample)."""
+        each = self.bytes_per_base_sample()
+        limit = memory_limit(each)
+        power = 1 << (limit.bit_length() - 1) if limit >= 1 else 0
+        if self.samples > power:
+            what = f"the {len(self.varying) + 2} design runs and gradient lane of a base sample"
+            raise ConfigError(
+                f"samples {self.samples!r} is invalid: must be a power of 2 within "
+                f"{MIN_SAMPLES}-{power:,} ({memory_why(each, what)})"
+            )
+        check_count(
+            "bootstrap",
+            self.bootstrap,
+            memory_limit(BOOTSTRAP_BYTES * self.samples),
+            memory_why(BOOTSTRAP_BYTES * self.samples, f"resamples of {self.samples:,} samples"),
+            minimum=10,
+            error=ConfigError,
+        )
 
     @property
     def runs(self) -> int:
@@ -252,7 +295,11 @@ def poincare_constant(dist) -> tuple[float, str]:
 
 # ---- batched evaluation ------------------------------------------------------------------------
 
-_COMPILED: dict = {}  # (pass, structure, block, device) -> compiled executable
+# (pass, structure, block, devices) -> (compiled executable, settings): the passes of the
+# latest runs, most recently used last. Bounded: every entry holds a compiled program, and
+# each new `settings` object is a new key.
+_COMPILED: collections.OrderedDict = collections.OrderedDict()
+COMPILED_SLOTS = 4
 
 
 def _extract(name: str, p):
@@ -388,6 +435,9 @@ def _run_pass(
     start = time.perf_counter()
     if key not in _COMPILED:
         _COMPILED[key] = (jax.jit(fn).lower(*put(0)).compile(), settings)  # settings kept alive
+        while len(_COMPILED) > COMPILED_SLOTS:
+            _COMPILED.popitem(last=False)
+    _COMPILED.move_to_end(key)
     executable = _COMPILED[key][0]
     compiled_at = time.perf_counter()
     outputs = []
@@ -560,7 +610,7 @@ def run_gsa(config: GSAConfig, out, settings=None, stream=None) -> dict:
     from ._solve import DEFAULT_SETTINGS
 
     settings = DEFAULT_SETTINGS if settings is None else settings
-    out = Path(out)
+    out = check_out_folder(out)
     start = time.perf_counter()
     _, values = saltelli_design(config)
     check_samples(config, values)
@@ -693,25 +743,15 @@ def run_gsa(config: GSAConfig, out, settings=None, stream=None) -> dict:
     _write_design(out, values, y, status, config)
     _write_gradients(out, values, rows, gy, g, gstatus, config)
     _write_csv(out / "indices.csv", table)
-    (out / "indices.md").write_text(_markdown(config, table, per_metric))
+    atomic_write_text(out / "indices.md", _markdown(config, table, per_metric))
     from ._gsa_plots import plot_indices
 
     plots = [plot_indices(config, metric, table, out) for metric in config.metrics]
     summary["plots"] = [p.name for p in plots]
     summary["wall_time_s"] = time.perf_counter() - start
-    (out / "gsa.json").write_text(json.dumps(_finite(_plain(summary)), indent=2, allow_nan=False))
+    # last, atomically: a gsa.json means every other output is complete
+    atomic_write_json(out / "gsa.json", summary)
     return summary
-
-
-def _plain(tree):
-    """numpy scalars as Python numbers (for JSON)."""
-    if isinstance(tree, dict):
-        return {str(k): _plain(v) for k, v in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return [_plain(v) for v in tree]
-    if isinstance(tree, np.generic):
-        return tree.item()
-    return tree
 
 
 def _versions() -> dict:
@@ -733,7 +773,6 @@ def _versions() -> dict:
 
 def _write_design(out: Path, values, y, status, config) -> None:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     d = len(config.varying)
     block = np.arange(status.size) % (d + 2)
@@ -742,12 +781,11 @@ def _write_design(out: Path, values, y, status, config) -> None:
     columns.update(values)
     columns.update({m: y[k] for k, m in enumerate(config.metrics)})
     columns["status"] = status.astype(np.int32)
-    pq.write_table(pa.table(columns), out / "design.parquet")
+    atomic_write_table(out / "design.parquet", pa.table(columns))
 
 
 def _write_gradients(out: Path, values, rows, gy, g, gstatus, config) -> None:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     columns = {"run": rows}
     columns.update({k: v[rows] for k, v in values.items()})
@@ -756,11 +794,11 @@ def _write_gradients(out: Path, values, rows, gy, g, gstatus, config) -> None:
         for i, name in enumerate(config.varying):
             columns[f"d[{m}]/d[{name}]"] = g[k, i]
     columns["status"] = gstatus.astype(np.int32)
-    pq.write_table(pa.table(columns), out / "gradients.parquet")
+    atomic_write_table(out / "gradients.parquet", pa.table(columns))
 
 
 def _write_csv(path: Path, table: list[dict]) -> None:
-    with open(path, "w", newline="") as handle:
+    with atomic_open(path, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(table[0]))
         writer.writeheader()
         for row in table:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ._mc_plots import _pyplot
+from ._output import atomic_savefig
 
 
 def plot_indices(config, metric: str, table: list[dict], out: Path) -> Path:
@@ -78,6 +79,6 @@ def plot_indices(config, metric: str, table: list[dict], out: Path) -> Path:
         f"({config.runs:,} runs)"
     )
     path = out / f"gsa_{metric}.png"
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
     return path

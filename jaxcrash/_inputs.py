@@ -35,12 +35,22 @@ def as_float_array(name: str, value) -> np.ndarray:
     return array
 
 
+MAX_SPEED_KMH = 200.0  # highest impact speed accepted [km/h] (README, docs/model.md)
+MAX_SPEED = MAX_SPEED_KMH / 3.6  # [m/s]
+
+
 def check_speed(speed) -> np.ndarray:
-    """Impact speed [m/s]: finite and > 0."""
+    """Impact speed [m/s]: finite, > 0 and at most `MAX_SPEED` (200 km/h: the paper simulates
+    35-85 km/h, and far beyond that the lumped linear model means nothing; a faster speed
+    is refused, not extrapolated)."""
     array = as_float_array("speed", speed)
-    bad = ~(np.isfinite(array) & (array > 0))
+    bad = ~(np.isfinite(array) & (array > 0) & (array <= MAX_SPEED))
     if np.any(bad):
-        raise ValueError(f"speed {first_bad(array, bad)!r} m/s is invalid: must be finite and > 0")
+        value = first_bad(array, bad)
+        raise ValueError(
+            f"speed {value!r} m/s is invalid: must be finite, > 0 and "
+            f"at most {MAX_SPEED:.4g} m/s ({MAX_SPEED_KMH:g} km/h, the model's validity limit)"
+        )
     return array
 
 

@@ -1,10 +1,13 @@
 """Monte Carlo configuration: the TOML schema, its validation and the input distributions.
 
-Schema (README, "Monte Carlo"): top-level `model` ("base" | "proposed"), `samples` (>= 1),
-`seed` (integer), `sampler` ("random" | "lhs" | "sobol"), optional `t_end` [s] and
-`preenergised`; tables `[speed_kmh]`, `[voltage]` and `[params."group.name"]`, each a
-distribution; `[thresholds]`: {metric name: limit} for exceedance probabilities. Every
-problem is reported before any work, as one `ConfigError` naming the key.
+Schema (README, "Monte Carlo"): top-level `model` ("base" | "proposed"), `samples` (>= 1 and
+at most what 8 GiB holds at `MonteCarloConfig.bytes_per_sample`: 13,765,920 for the
+proposed model with two varying inputs),
+`seed` (integer), `sampler` ("random" | "lhs" | "sobol"), optional `t_end` [s] (0.05 s <=
+t_end < 3.6 s) and `preenergised`; tables `[speed_kmh]`, `[voltage]` and
+`[params."group.name"]`, each a distribution; `[thresholds]`: {metric name: limit} for
+exceedance probabilities (names of the result columns, `result_metrics`). Every problem is
+reported before any work, as one `ConfigError` naming the key.
 
 Distributions (`dist = ...`): `fixed` (value), `uniform` (low < high), `normal` (mean, std > 0),
 `truncnormal` (mean, std > 0, low < high: the normal restricted to [low, high]), `lognormal`
@@ -24,6 +27,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SAMPLERS = ("random", "lhs", "sobol")
+MAX_SEED = 2**63 - 1
 TOP_LEVEL = {
     "model",
     "samples",
@@ -50,14 +54,27 @@ class ConfigError(ValueError):
 
 
 def load_toml(path) -> dict:
-    """The TOML file's contents; a missing or malformed file is one `ConfigError` line."""
+    """The TOML file's contents (every config command reads its file here). A file that is
+    missing, a folder, unreadable, not UTF-8 text or not valid TOML is one `ConfigError` line
+    naming the file."""
+    name = repr(str(path))
     try:
         with open(path, "rb") as handle:
             return tomllib.load(handle)
     except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+        raise ConfigError(f"config file {name} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {name} is a folder: give a TOML file") from None
+    except PermissionError:
+        raise ConfigError(f"config file {name} cannot be read: permission denied") from None
+    except UnicodeDecodeError as error:
+        raise ConfigError(
+            f"config file {name} is not a TOML text file (not UTF-8 at byte {error.start})"
+        ) from None
     except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {error}") from None
+        raise ConfigError(f"config file {name} is not valid TOML: {error}") from None
+    except OSError as error:
+        raise ConfigError(f"config file {name} cannot be read: {error.strerror}") from None
 
 
 class Distribution:
@@ -135,19 +152,17 @@ class MonteCarloConfig:
             raise ConfigError(f"model {self.model!r} is invalid: must be 'base' or 'proposed'")
         self.samples = _integer(raw, "samples", None, minimum=1)
         self.seed = _integer(raw, "seed", 0, minimum=0)
+        if self.seed > MAX_SEED:
+            raise ConfigError(
+                f"seed {self.seed!r} is invalid: must be a whole number within 0-{MAX_SEED} "
+                "(a 63-bit integer, what JAX's random keys take)"
+            )
         self.sampler = raw.get("sampler", "random")
         if self.sampler not in SAMPLERS:
             raise ConfigError(
                 f"sampler {self.sampler!r} is invalid: must be one of {', '.join(SAMPLERS)}"
             )
-        self.t_end = raw.get("t_end", 0.3)
-        if (
-            isinstance(self.t_end, bool)
-            or not isinstance(self.t_end, (int, float))
-            or not (math.isfinite(self.t_end) and self.t_end > 0)
-        ):
-            raise ConfigError(f"t_end {self.t_end!r} is invalid: must be a number > 0 [s]")
-        self.t_end = float(self.t_end)
+        self.t_end = config_t_end(raw.get("t_end", 0.3))
         self.preenergised = raw.get("preenergised", False)
         if not isinstance(self.preenergised, bool):
             raise ConfigError(f"preenergised {self.preenergised!r} is invalid: true or false")
@@ -171,7 +186,19 @@ class MonteCarloConfig:
                 )
             self.inputs[name] = Distribution(f'params."{name}"', spec)
         self.thresholds = {}
-        for metric, limit in raw.get("thresholds", {}).items():
+        thresholds = raw.get("thresholds", {})
+        if not isinstance(thresholds, dict):
+            raise ConfigError(
+                f"thresholds {thresholds!r} is invalid: must be a table of metric = limit, "
+                "e.g. [thresholds] deceleration_ms2_M4 = 588.4"
+            )
+        metrics = result_metrics(self.build_model())
+        for metric, limit in thresholds.items():
+            if metric not in metrics:
+                raise ConfigError(
+                    f"thresholds.{metric}: no such metric of the {self.model} model; metrics "
+                    f"are {', '.join(metrics)}"
+                )
             if (
                 isinstance(limit, bool)
                 or not isinstance(limit, (int, float))
@@ -180,6 +207,22 @@ class MonteCarloConfig:
                 raise ConfigError(f"thresholds.{metric} {limit!r} is invalid: must be a number")
             self.thresholds[metric] = float(limit)
         self._check_support()
+        self._check_sizes()
+
+    def bytes_per_sample(self) -> int:
+        """Memory one sample takes in a run: its uniform variates (twice: Sobol' draws a
+        power-of-two prefix) and its row of inputs and results, twice (the chunks merged
+        into one table and the summary's copies)."""
+        columns = 2 + len(self.inputs) + len(result_metrics(self.build_model()))
+        return 8 * (2 * columns + 2 * len(self.sampled()))
+
+    def _check_sizes(self) -> None:
+        """`samples` at most what `MEMORY_BUDGET_BYTES` holds (one `ConfigError`)."""
+        from ._bounds import check_count, memory_limit, memory_why
+
+        each = self.bytes_per_sample()
+        why = memory_why(each, "the samples and their results")
+        check_count("samples", self.samples, memory_limit(each), why, error=ConfigError)
 
     def build_model(self):
         from ._models import BaseModel, ProposedModel
@@ -188,6 +231,8 @@ class MonteCarloConfig:
 
     def _check_support(self):
         """Distributions that can give impossible values are errors before any work."""
+        from ._inputs import MAX_SPEED_KMH
+
         for name, dist in self.inputs.items():
             if name.startswith("mr.voltage_") and not dist.is_fixed:
                 raise ConfigError(
@@ -200,6 +245,13 @@ class MonteCarloConfig:
                     raise ConfigError(
                         f"speed_kmh: {dist.describe()} can give speeds <= 0 km/h; "
                         'use dist = "truncnormal" with low > 0'
+                    )
+                highest = _highest(dist)
+                if highest is not None and highest > MAX_SPEED_KMH:
+                    raise ConfigError(
+                        f"speed_kmh: {dist.describe()} gives speeds up to {highest:g} km/h; "
+                        f"allowed are speeds up to {MAX_SPEED_KMH:g} km/h (the model's "
+                        "validity limit)"
                     )
 
     @classmethod
@@ -216,6 +268,36 @@ class MonteCarloConfig:
     def sampled(self) -> list[str]:
         """Names of the inputs that vary (the dimensions of the sampler)."""
         return [k for k, d in self.inputs.items() if not d.is_fixed]
+
+
+def config_t_end(value) -> float:
+    """A config's `t_end` [s]: within the crash metrics' range (0.05 s <= t_end < 3.6 s on
+    their 601 points, `jaxcrash._crash_metrics.t_end_range`); else one `ConfigError`."""
+    from ._api import CRASH_METRICS_POINTS
+    from ._crash_metrics import check_metrics_t_end
+
+    try:
+        return check_metrics_t_end(value, CRASH_METRICS_POINTS)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
+def result_metrics(model) -> list[str]:
+    """The result columns of a Monte Carlo run of `model` (every `[thresholds]` name)."""
+    from ._sensitivity import metric_names
+
+    names = metric_names(model)
+    at = names.index("max_crush_m") if "max_crush_m" in names else len(names)
+    return names[:at] + ["energy_balance_residual"] + names[at:]
+
+
+def _highest(dist: Distribution) -> float | None:
+    """The highest value a bounded distribution can give (None: unbounded above; its samples
+    are checked once drawn)."""
+    v = dist.values
+    return {"fixed": v.get("value"), "uniform": v.get("high"), "truncnormal": v.get("high")}.get(
+        dist.kind
+    )
 
 
 def _lowest(dist: Distribution) -> float | None:

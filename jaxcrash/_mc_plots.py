@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._output import atomic_savefig
+
 G = 9.80665
 
 
@@ -21,6 +23,7 @@ def _pyplot():
 
 
 def _distribution(values: np.ndarray, label: str, path: Path, title: str) -> None:
+    values = values[np.isfinite(values)]
     plt = _pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     ax1.hist(values, bins=min(80, max(10, int(np.sqrt(values.size)))), color="tab:blue")
@@ -32,13 +35,13 @@ def _distribution(values: np.ndarray, label: str, path: Path, title: str) -> Non
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
 def plot_results(table, out: Path) -> list[Path]:
-    """Write the three plots of a run's results table (ok lanes only) into `out`; none when
-    no sample finished."""
+    """Write the three plots of a run's results table (ok lanes with finite values only) into
+    `out`, each atomically; none when no sample finished."""
     ok = table.column("status").to_numpy() == 0
     if not ok.any():
         return []
@@ -84,6 +87,6 @@ def plot_results(table, out: Path) -> list[Path]:
     )
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(paths[2], dpi=110)
+    atomic_savefig(fig, paths[2], dpi=110)
     plt.close(fig)
     return paths

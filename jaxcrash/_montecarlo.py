@@ -8,21 +8,29 @@
   (`peaks` and `crash_metrics`) in fixed ensembles of `ENSEMBLE` lanes, so every sample's
   result is independent of the chunk size, the devices and the processes (chunk sizes are
   rounded to a multiple of `ENSEMBLE`). Each finished chunk is written atomically
-  (`chunks/chunk-NNNNNN.parquet`, renamed into place); `resume` skips the chunks already on
-  disk, so a killed run continues where it stopped with identical final results. Failed lanes
-  are kept with their `status` and counted.
-- **Outputs**: `samples.parquet` (inputs and every flattened metric), `summary.json` (counts,
-  moments, quantiles, exceedance probabilities with Wilson 95 % intervals, wall time,
-  throughput, versions, devices) and PNG plots.
-- **Several processes** (`jax.distributed`): process p of P computes the chunks k with
-  k mod P = p into the shared output folder; after a barrier, process 0 merges.
+  (`chunks/chunk-NNNNNN.parquet`, renamed into place). Failed lanes are kept with their
+  `status` and counted.
+- **One study per folder**: `run.json` records what the chunks belong to (config digest,
+  chunk size, ensemble, sample count, versions of jaxcrash, jax, jaxlib, diffrax, equinox);
+  `resume` requires it to match, and keeps a chunk only if it is readable and holds exactly
+  its samples (ids and inputs), recomputing any other, so a killed run continues where it
+  stopped with identical final results. A folder holding another run is refused (`OutputError`,
+  exit code 2) unless `resume` or `overwrite`; `.lock` (`_output.OutputLock`) keeps a second
+  run out while one runs. Every check happens before anything is written or deleted.
+- **Outputs**, once every chunk is there, each atomically: `samples.parquet` (inputs and every
+  flattened metric), PNG plots, and last `summary.json` (counts; per metric n, mean, std and
+  quantiles over the status-0 lanes with a finite value; exceedance probabilities over the
+  status-0 lanes with a value, their denominator n, with Wilson 95 % intervals on n; wall
+  time, throughput, versions, devices).
+- **Several processes** (`jax.distributed`): process 0 checks and locks the folder and writes
+  `run.json` before a first barrier; process p of P computes the chunks k with k mod P = p
+  into the shared output folder; after a second barrier, process 0 merges.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -30,6 +38,17 @@ from pathlib import Path
 import numpy as np
 
 from ._mc_config import ConfigError, MonteCarloConfig
+from ._output import (
+    LOCK_NAME,
+    IncompleteRunError,
+    OutputError,
+    OutputLock,
+    atomic_write_json,
+    atomic_write_table,
+    check_out_folder,
+    is_temporary,
+    remove_if_empty,
+)
 
 ENSEMBLE = 512  # lanes that share one solve in a Monte Carlo run, fixed for reproducibility
 DEFAULT_CHUNK = 8 * ENSEMBLE  # 4,096 samples per chunk file
@@ -174,14 +193,30 @@ def _chunk_path(out: Path, k: int) -> Path:
     return out / "chunks" / f"chunk-{k:06d}.parquet"
 
 
-def _write_table(columns: dict, path: Path) -> None:
-    """Write columns as Parquet atomically (a temporary file renamed into place)."""
-    import pyarrow as pa
+def _rows(config: MonteCarloConfig, size: int, k: int) -> slice:
+    """The samples of chunk `k`."""
+    return slice(k * size, min((k + 1) * size, config.samples))
+
+
+def _read_chunk(path: Path, config: MonteCarloConfig, samples: dict, index: slice):
+    """Chunk file `path` as a table if it is readable and holds exactly the samples `index`
+    of this run (their sample ids and the inputs drawn for them, bit for bit); else None."""
     import pyarrow.parquet as pq
 
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    pq.write_table(pa.table(columns), tmp)
-    os.replace(tmp, path)
+    try:
+        table = pq.read_table(path)
+    except Exception:  # absent, truncated or not Parquet at all
+        return None
+    names = set(table.column_names)
+    if not {"sample", "status", *samples} <= names:
+        return None
+    ids = np.arange(config.samples)[index]
+    if not np.array_equal(table.column("sample").to_numpy(), ids):
+        return None
+    for name, values in samples.items():
+        if not np.array_equal(table.column(name).to_numpy(), values[index]):
+            return None
+    return table
 
 
 def chunk_size_for(requested: int | None) -> int:
@@ -223,6 +258,38 @@ class Progress:
                 self.next_log += 0.1
 
 
+PLOTS = ("occupant_deceleration.png", "crush.png", "deceleration_vs_speed.png")
+RESULTS = ("summary.json", "samples.parquet", *PLOTS)  # a finished run's outputs
+
+
+def _versions() -> dict:
+    """Versions of the packages that change results (recorded in run.json)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from . import __version__
+
+    found = {"jaxcrash": __version__}
+    for package in ("jax", "jaxlib", "diffrax", "equinox"):
+        try:
+            found[package] = version(package)
+        except PackageNotFoundError:
+            found[package] = None
+    return found
+
+
+def run_record(config: MonteCarloConfig, size: int) -> dict:
+    """What `DIR/run.json` records about a run: its chunks belong to exactly this (config
+    digest, chunk size, ensemble, sample count and versions of the packages that change
+    results); `--resume` must match every entry."""
+    return {
+        "config": config.fingerprint(),
+        "chunk_size": size,
+        "ensemble": ENSEMBLE,
+        "samples": config.samples,
+        "versions": _versions(),
+    }
+
+
 def run(
     config: MonteCarloConfig,
     out,
@@ -232,91 +299,210 @@ def run(
     num_processes: int = 1,
     barrier=None,
     stream=None,
+    overwrite: bool = False,
+    group: str | None = None,
 ) -> dict | None:
-    """Run the Monte Carlo study into `out`; returns the summary (None on processes > 0).
+    """Run the Monte Carlo study into folder `out`; returns the summary (None on processes > 0).
+
+    The config (threshold names included, by `MonteCarloConfig`) and its samples are checked
+    before anything is written (`ConfigError`). `out` must be new or empty of Monte Carlo outputs, unless `resume`
+    (continue the run recorded in `out/run.json`: config digest, chunk size, sample count and
+    package versions must match, else `OutputError`) or `overwrite` (remove that run's outputs
+    first). Process 0 holds `out/.lock` for the whole run (`OutputError` where another live
+    process holds it; a stale one is taken over). A chunk file counts as done only when it is
+    readable and holds exactly its samples (ids and inputs); any other is recomputed, with a
+    line on `stream` (default stderr). `samples.parquet`, the plots and `summary.json` (last)
+    are written atomically at the end, once every chunk is there (`IncompleteRunError` where
+    one is missing or damaged).
 
     With several processes, each computes the chunks k with k mod num_processes ==
-    process_id; `barrier()` (every process) waits for all chunks before process 0 merges.
+    process_id; `barrier()` (every process) is called twice: once process 0 has set the folder
+    up (the others then check `out/.lock` names this run's `group`, e.g. the coordinator
+    address, and `out/run.json` matches), and once every chunk is written, before process 0
+    merges.
     """
     import jax
 
-    out = Path(out)
+    from ._mc_plots import plot_results
+
+    if resume and overwrite:
+        raise OutputError("--resume and --overwrite exclude each other: give one of them")
+    out = check_out_folder(out)
+    stream = stream or sys.stderr
     size = chunk_size_for(chunk_size)
-    (out / "chunks").mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     samples = draw_samples(config)
     check_samples(config, samples)
+    record = run_record(config, size)
     n_chunks = -(-config.samples // size)
-    mine = [k for k in range(n_chunks) if k % num_processes == process_id]
-    _check_run_record(out, config, size, resume)
-    if not resume:
+    lock = None
+    if process_id == 0:
+        lock = _set_up(out, record, resume, overwrite, group, stream, barrier)
+    else:
+        if barrier is not None:
+            barrier()
+        _join(out, record, group)
+    try:
+        mine = [k for k in range(n_chunks) if k % num_processes == process_id]
+        todo = []
         for k in mine:
-            _chunk_path(out, k).unlink(missing_ok=True)
-    todo = [k for k in mine if not _chunk_path(out, k).exists()]
-    done_before = sum(min(size, config.samples - k * size) for k in mine if k not in todo)
-    total = sum(min(size, config.samples - k * size) for k in mine)
-    progress = Progress(total, done_before, stream)
-    computed = 0
-    for k in todo:
-        index = slice(k * size, min((k + 1) * size, config.samples))
-        _write_table(evaluate(config, samples, index), _chunk_path(out, k))
-        computed += index.stop - index.start
-        progress.update(index.stop - index.start)
+            path = _chunk_path(out, k)
+            if not path.exists():
+                todo.append(k)
+            elif _read_chunk(path, config, samples, _rows(config, size, k)) is None:
+                print(
+                    f"jaxcrash montecarlo: chunk {k} is damaged or belongs to another run: "
+                    "recomputing",
+                    file=stream,
+                    flush=True,
+                )
+                todo.append(k)
+        done_before = sum(min(size, config.samples - k * size) for k in mine if k not in todo)
+        total = sum(min(size, config.samples - k * size) for k in mine)
+        progress = Progress(total, done_before, stream)
+        computed = 0
+        for k in todo:
+            index = _rows(config, size, k)
+            atomic_write_table(_chunk_path(out, k), evaluate(config, samples, index))
+            computed += index.stop - index.start
+            progress.update(index.stop - index.start)
+        if barrier is not None:
+            barrier()
+        if process_id != 0:
+            return None
+        wall = time.perf_counter() - start
+        table = _merge(out, n_chunks, config, samples, size)
+        summary = summarise(
+            config, table, wall, computed, size, num_processes, [str(d) for d in jax.devices()]
+        )
+        atomic_write_table(out / "samples.parquet", table)
+        plot_results(table, out)
+        atomic_write_json(out / "summary.json", summary)  # last: the run is finished
+        return summary
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _set_up(out: Path, record: dict, resume: bool, overwrite: bool, group, stream, barrier):
+    """Process 0: create and lock `out`, refuse a folder that holds another run (unless
+    `resume` with a matching run.json, or `overwrite`), clear what must go and write run.json;
+    then `barrier()`, also when refusing (the other processes then find no lock of theirs and
+    stop). Returns the held lock. A refusal writes and deletes nothing (a folder created here
+    is removed again)."""
+    created = not out.exists()
+    lock = None
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        extra = {"command": "montecarlo", "run": record["config"], "group": group}
+        lock = OutputLock(out, "jaxcrash montecarlo", stream, extra).acquire()
+        _claim(out, record, resume, overwrite)
+        (out / "chunks").mkdir(exist_ok=True)
+        atomic_write_json(out / "run.json", record)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        if created:
+            remove_if_empty(out)
+        if barrier is not None:
+            barrier()
+        raise
     if barrier is not None:
         barrier()
-    if process_id != 0:
-        return None
-    wall = time.perf_counter() - start
-    table = _merge(out, n_chunks)
-    summary = summarise(
-        config, table, wall, computed, size, num_processes, [str(d) for d in jax.devices()]
-    )
-    (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, allow_nan=False))
-    from ._mc_plots import plot_results
-
-    plot_results(table, out)
-    return summary
+    return lock
 
 
-def _check_run_record(out: Path, config: MonteCarloConfig, size: int, resume: bool) -> None:
-    """`DIR/run.json` records which config and chunk size the chunks belong to; a resumed run
-    must match it (chunks of another study are never mixed in)."""
-    record = {
-        "config": config.fingerprint(),
-        "chunk_size": size,
-        "ensemble": ENSEMBLE,
-        "samples": config.samples,
-    }
+def _claim(out: Path, record: dict, resume: bool, overwrite: bool) -> None:
+    """Check that this run may use `out` (under its lock) and clear what it replaces."""
     path = out / "run.json"
+    held = [n for n in ("run.json", "chunks", *RESULTS) if (out / n).exists()]
     if resume and path.exists():
-        found = json.loads(path.read_text())
-        if found != record:
-            changed = ", ".join(k for k in record if found.get(k) != record[k])
-            raise ConfigError(
-                f"--resume: {out} holds a run with a different {changed}; "
-                "use the same config and --chunk-size, or a new --out"
+        try:
+            found = json.loads(path.read_text())
+        except (OSError, ValueError):
+            found = {}
+        changed = _differences(found if isinstance(found, dict) else {}, record)
+        if changed:
+            raise OutputError(
+                f"--resume: {out} holds a run with a different {changed}; resume with the "
+                "same config, --chunk-size and package versions, or use --overwrite to start "
+                "again, or another --out"
             )
-    tmp = path.with_name(f"run.json.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
-
-
-def _merge(out: Path, n_chunks: int):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    missing = [k for k in range(n_chunks) if not _chunk_path(out, k).exists()]
-    if missing:
-        raise RuntimeError(
-            f"{len(missing)} chunk(s) missing in {out / 'chunks'} (first: "
-            f"{missing[0]}): run again with --resume"
+    elif resume and held:
+        raise OutputError(
+            f"--resume: {out} has no run.json, so its chunks cannot be checked against this "
+            "run: use --overwrite to start again, or another --out"
         )
-    table = pa.concat_tables([pq.read_table(_chunk_path(out, k)) for k in range(n_chunks)])
-    tmp = out / "samples.parquet.tmp"
-    pq.write_table(table, tmp)
-    os.replace(tmp, out / "samples.parquet")
-    return table
+    elif held and not overwrite:
+        shown = ", ".join(held[:3]) + (", ..." if len(held) > 3 else "")
+        raise OutputError(
+            f"{out} holds another Monte Carlo run ({shown}): use --resume to continue it, "
+            "--overwrite to replace it, or another --out"
+        )
+    # the run is finished only once its outputs are written again (summary.json first out)
+    for name in RESULTS:
+        (out / name).unlink(missing_ok=True)
+    chunks = out / "chunks"
+    if chunks.is_dir():
+        for p in chunks.iterdir():
+            stale = is_temporary(p) or ".tmp-" in p.name  # left by a killed process
+            if stale or (not resume and p.name.startswith("chunk-")):
+                p.unlink(missing_ok=True)
+    if not resume:
+        path.unlink(missing_ok=True)
 
+
+def _differences(found: dict, record: dict) -> str:
+    """The entries in which a run.json differs from this run's record, in words."""
+    changed = []
+    for key, value in record.items():
+        if key == "versions" and isinstance(found.get(key), dict):
+            changed += [
+                f"{p} version ({found[key].get(p)} there, {v} here)"
+                for p, v in value.items()
+                if found[key].get(p) != v
+            ]
+        elif found.get(key) != value:
+            label = {"config": "config", "chunk_size": "chunk size", "samples": "sample count"}
+            changed.append(f"{label.get(key, key)} ({found.get(key)} there, {value} here)")
+    return ", ".join(changed)
+
+
+def _join(out: Path, record: dict, group) -> None:
+    """Processes > 0, after the set-up barrier: `out` is locked for this run by process 0."""
+    try:
+        holder = json.loads((out / LOCK_NAME).read_text())
+        found = json.loads((out / "run.json").read_text())
+    except (OSError, ValueError):
+        holder, found = {}, {}
+    if not isinstance(holder, dict) or holder.get("group") != group or holder.get(
+        "run"
+    ) != record["config"] or found != record:
+        raise OutputError(
+            f"{out} was not set up for this run by process 0 (see its error): nothing done"
+        )
+
+
+def _merge(out: Path, n_chunks: int, config: MonteCarloConfig, samples: dict, size: int):
+    """Every chunk, checked, as one table (in memory); `IncompleteRunError` where one is
+    missing or damaged."""
+    import pyarrow as pa
+
+    tables, bad = [], []
+    for k in range(n_chunks):
+        table = _read_chunk(_chunk_path(out, k), config, samples, _rows(config, size, k))
+        if table is None:
+            bad.append(k)
+        tables.append(table)
+    if not bad:
+        try:
+            return pa.concat_tables(tables)
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            bad = [0]
+    raise IncompleteRunError(
+        f"{len(bad)} chunk(s) in {out / 'chunks'} missing or damaged (first: {bad[0]}): "
+        "run again with --resume"
+    )
 
 # ---- summary -----------------------------------------------------------------------------------
 
@@ -333,18 +519,41 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return (lo, hi)
 
 
-def _finite(tree):
-    """NaN and infinities as None: summary.json stays strict JSON."""
-    if isinstance(tree, dict):
-        return {k: _finite(v) for k, v in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return [_finite(v) for v in tree]
-    if isinstance(tree, float) and not math.isfinite(tree):
-        return None
-    return tree
+def _statistics(values: np.ndarray) -> dict:
+    """n, mean, std and quantiles of the finite `values` (the others are left out; with none,
+    the statistics are None: null in summary.json)."""
+    values = values[np.isfinite(values)]
+    n = int(values.size)
+    stats = {"n": n, "mean": float(np.mean(values)) if n else None}
+    stats["std"] = float(np.std(values, ddof=1)) if n > 1 else None
+    q = np.quantile(values, QUANTILES) if n else [None] * len(QUANTILES)
+    for p, v in zip(QUANTILES, q):
+        stats[f"q{round(100 * p):02d}"] = None if v is None else float(v)
+    return stats
+
+
+def exceedance_probability(values: np.ndarray, limit: float) -> dict:
+    """P(value > limit) over the lanes that have a value (NaN lanes are left out; +inf
+    exceeds): {"threshold", "n" (the denominator), "exceeded", "probability", "ci95"
+    (Wilson interval on n)}."""
+    values = values[~np.isnan(values)]
+    n, k = int(values.size), int(np.sum(values > limit))
+    lo, hi = wilson_interval(k, n)
+    return {
+        "threshold": limit,
+        "n": n,
+        "exceeded": k,
+        "probability": k / n if n else None,
+        "ci95": [lo, hi],
+    }
 
 
 def summarise(config, table, wall_s, computed, chunk, processes, devices) -> dict:
+    """The run's summary (summary.json). Statistics of every metric are over the lanes with
+    status 0 and a finite value of that metric, `n` of them (`undefined`: status-0 lanes
+    without one, e.g. an OLC that does not exist); exceedance probabilities are over the
+    status-0 lanes that have a value, their denominator `n` stated, with Wilson 95 %
+    intervals on that `n`."""
     import diffrax
     import jax
 
@@ -357,16 +566,10 @@ def summarise(config, table, wall_s, computed, chunk, processes, devices) -> dic
     for name in table.column_names:
         if name in skip:
             continue
-        values = table.column(name).to_numpy()[ok]
-        if values.size == 0:
-            metrics[name] = None
-            continue
-        q = np.quantile(values, QUANTILES)
-        metrics[name] = {
-            "mean": float(np.mean(values)),
-            "std": float(np.std(values, ddof=1)) if values.size > 1 else 0.0,
-            **{f"q{round(100 * p):02d}": float(v) for p, v in zip(QUANTILES, q)},
-        }
+        values = table.column(name).to_numpy()[ok].astype(np.float64)
+        stats = _statistics(values)
+        stats["undefined"] = int(values.size) - stats["n"]
+        metrics[name] = stats
     exceedance = {}
     for name, limit in config.thresholds.items():
         if name not in table.column_names:
@@ -374,16 +577,8 @@ def summarise(config, table, wall_s, computed, chunk, processes, devices) -> dic
                 f"thresholds.{name}: no such metric; metrics are "
                 f"{', '.join(n for n in table.column_names if n not in skip)}"
             )
-        values = table.column(name).to_numpy()[ok]
-        k = int(np.sum(values > limit))
-        lo, hi = wilson_interval(k, values.size)
-        exceedance[name] = {
-            "threshold": limit,
-            "exceeded": k,
-            "of": int(values.size),
-            "probability": k / values.size if values.size else None,
-            "ci95": [lo, hi],
-        }
+        values = table.column(name).to_numpy()[ok].astype(np.float64)
+        exceedance[name] = exceedance_probability(values, limit)
     return {
         "samples": config.samples,
         "done": int(np.sum(ok)),

@@ -19,17 +19,18 @@ J + sum((max(0, lambda + rho g)^2 - lambda^2) / (2 rho)) with g = metric / limit
 lambda <- max(0, lambda + rho g), until the limits hold. Gradients are reverse-mode AD through
 the solve.
 
-Config schema (README, "Design optimisation"): `objective`, `temperature` (>= 0), `t_end`,
-`n_points`; `[speeds] speed_kmh = [...]`, `weights = [...]` (optional); `[design."group.name"]
-low, high, initial (optional), log (optional, default true)`; `[voltage] mode, value (V: the
+Config schema (README, "Design optimisation"): `objective`, `temperature` (>= 0), `n_points`
+(11-10,000), `t_end` (0.05 s <= t_end < 6 ms x (n_points - 1): 3.6 s on 601 points);
+`[speeds] speed_kmh = [...]`, `weights = [...]` (optional); `[design."group.name"] low,
+high, initial (optional), log (optional, default true)`; `[voltage] mode, value (V: the
 fixed voltage, or the highest allowed), knots_s (schedule)`; `[constraints] metric = limit`;
 `[params] "group.name" = value` (fixed changes); `[optimizer] method ("lbfgs" | "adam"),
-max_steps (per outer iteration), learning_rate (adam), outer (iterations), penalty (rho)`.
+max_steps (per outer iteration, a whole number 1-10,000), learning_rate (adam), outer
+(iterations, 1-100), penalty (rho)`. Speeds up to 200 km/h; knots within 0-t_end.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -40,11 +41,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._api import simulate
+from ._bounds import MAX_POINTS, MAX_POINTS_WHY, check_count
 from ._control import FeedbackLaw, SemiActiveModel, VoltageSchedule
-from ._crash_metrics import clip_deceleration, refined_max, window_samples
+from ._crash_metrics import check_metrics_t_end, clip_deceleration, refined_max, window_samples
 from ._fitting import Bounded, minimise
+from ._inputs import MAX_SPEED_KMH
 from ._mc_config import ConfigError, load_toml
 from ._models import ProposedModel
+from ._output import atomic_savefig, atomic_write_json, atomic_write_text, check_out_folder
 from ._surrogates import smooth_max
 
 KMH = 1.0 / 3.6
@@ -55,6 +59,8 @@ TOP_LEVEL = {
     "objective", "temperature", "t_end", "n_points", "speeds", "design", "voltage",
     "constraints", "params", "optimizer",
 }  # fmt: skip
+MAX_ITERATIONS = 10_000  # optimizer.max_steps: inner steps per outer iteration
+MAX_OUTER = 100  # optimizer.outer: augmented-Lagrangian iterations
 FEEDBACK_BOUND = 12.0  # |bias|, |gains| <= 12: the sigmoid then spans 6e-6 .. 1 - 6e-6
 
 
@@ -66,6 +72,11 @@ def _number(key, value, minimum=None, strict=False):
             f"{key} {value!r} is invalid: must be {'>' if strict else '>='} {minimum}"
         )
     return float(value)
+
+
+def _whole(key, value, limit):
+    """A whole-number key (an int, not 1.5 nor 2.0) within 1..limit, else one `ConfigError`."""
+    return check_count(key, value, limit, "an iteration count", 1, ConfigError)
 
 
 def _table(raw, key):
@@ -92,16 +103,23 @@ class OptimizeConfig:
                 f"objective {self.objective!r} is invalid: must be one of {', '.join(OBJECTIVES)}"
             )
         self.temperature = _number("temperature", raw.get("temperature", 0.002), 0.0)
-        self.t_end = _number("t_end", raw.get("t_end", 0.3), 0.0, strict=True)
-        n_points = raw.get("n_points", 601)
-        if isinstance(n_points, bool) or not isinstance(n_points, int) or n_points < 11:
-            raise ConfigError(f"n_points {n_points!r} is invalid: must be a whole number >= 11")
-        self.n_points = n_points
+        self.n_points = check_count(
+            "n_points", raw.get("n_points", 601), MAX_POINTS, MAX_POINTS_WHY, 11, ConfigError
+        )
+        try:
+            self.t_end = check_metrics_t_end(raw.get("t_end", 0.3), self.n_points)
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
         speeds = _table(raw, "speeds")
         kmh = speeds.get("speed_kmh")
         if not isinstance(kmh, list) or not kmh:
             raise ConfigError("speeds.speed_kmh is missing: give a list of speeds [km/h] > 0")
         self.speeds_kmh = np.array([_number("speeds.speed_kmh", v, 0.0, True) for v in kmh])
+        if self.speeds_kmh.max() > MAX_SPEED_KMH:
+            raise ConfigError(
+                f"speeds.speed_kmh {self.speeds_kmh.max():g} is invalid: allowed are speeds "
+                f"up to {MAX_SPEED_KMH:g} km/h (the model's validity limit)"
+            )
         weights = speeds.get("weights", [1.0] * len(kmh))
         if not isinstance(weights, list) or len(weights) != len(kmh):
             raise ConfigError(
@@ -176,6 +194,11 @@ class OptimizeConfig:
                 raise ConfigError(
                     f"voltage.knots_s {list(knots)!r} is invalid: must start at 0 and increase"
                 )
+            if self.knots_s[-1] > self.t_end:
+                raise ConfigError(
+                    f"voltage.knots_s {self.knots_s[-1]!r} is invalid: every knot must be "
+                    f"within 0-t_end ({self.t_end:g} s)"
+                )
         if not self.design and self.voltage_mode == "fixed":
             raise ConfigError(
                 'nothing to optimise: give [design."group.name"] tables or a voltage mode other than fixed'
@@ -193,11 +216,11 @@ class OptimizeConfig:
         self.method = opt.get("method", "lbfgs")
         if self.method not in ("lbfgs", "adam"):
             raise ConfigError(f"optimizer.method {self.method!r} is invalid: must be lbfgs or adam")
-        self.max_steps = int(_number("optimizer.max_steps", opt.get("max_steps", 30), 1))
+        self.max_steps = _whole("optimizer.max_steps", opt.get("max_steps", 30), MAX_ITERATIONS)
         self.learning_rate = _number(
             "optimizer.learning_rate", opt.get("learning_rate", 0.05), 0.0, True
         )
-        self.outer = int(_number("optimizer.outer", opt.get("outer", 4), 1))
+        self.outer = _whole("optimizer.outer", opt.get("outer", 4), MAX_OUTER)
         self.penalty = _number("optimizer.penalty", opt.get("penalty", 100.0), 0.0, True)
 
     @classmethod
@@ -351,7 +374,11 @@ def _timed(fn, *args, repeat=3):
 
 
 def optimize(config: OptimizeConfig, out=None, progress=None) -> dict:
-    """Run the optimisation; write the results into `out` (if given); return the summary."""
+    """Run the optimisation; write the results into `out` (if given: created only once the
+    optimisation is done); return the summary. `OutputError` before any work where `out` is
+    not a usable folder."""
+    if out is not None:
+        check_out_folder(out)
     start = time.perf_counter()
     paper_model, paper_voltages = (
         config.base_model,
@@ -441,14 +468,14 @@ def optimize(config: OptimizeConfig, out=None, progress=None) -> dict:
 
 def write(summary: dict, out: Path, config: OptimizeConfig, z) -> None:
     """design.json, design.md, convergence.png, per_speed.png (and voltage.png for a
-    schedule or feedback law)."""
+    schedule or feedback law) into `out`, each atomically, design.json last."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    out = check_out_folder(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "design.json").write_text(json.dumps(summary, indent=2))
     smooth = config.objective == "deceleration_ms2_M4" and config.temperature > 0
     what = (
         f"smooth peak deceleration (temperature {config.temperature:g})"
@@ -498,14 +525,14 @@ def write(summary: dict, out: Path, config: OptimizeConfig, z) -> None:
             f"total {summary['wall_time_s']:.0f} s."
         ),
     ]
-    (out / "design.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(out / "design.md", "\n".join(lines) + "\n")
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.semilogy(np.asarray(summary["loss_history"]) - min(summary["loss_history"]) + 1e-12)
     ax.set(xlabel="step", ylabel="loss - best loss", title="augmented Lagrangian")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "convergence.png", dpi=110)
+    atomic_savefig(fig, out / "convergence.png", dpi=110)
     plt.close(fig)
 
     fig, axes = plt.subplots(
@@ -524,7 +551,7 @@ def write(summary: dict, out: Path, config: OptimizeConfig, z) -> None:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "per_speed.png", dpi=110)
+    atomic_savefig(fig, out / "per_speed.png", dpi=110)
     plt.close(fig)
 
     if config.voltage_mode in ("schedule", "feedback"):
@@ -546,5 +573,7 @@ def write(summary: dict, out: Path, config: OptimizeConfig, z) -> None:
         ax.grid(alpha=0.3)
         ax.legend()
         fig.tight_layout()
-        fig.savefig(out / "voltage.png", dpi=110)
+        atomic_savefig(fig, out / "voltage.png", dpi=110)
         plt.close(fig)
+    # last: a design.json means the other outputs are complete
+    atomic_write_json(out / "design.json", summary)  # strict JSON: NaN and infinities as null

@@ -36,6 +36,9 @@ def _as_float_array(value) -> jax.Array:
         raise ValueError(f"parameter value {value!r} is not a number") from None
 
 
+VOLTAGE_LIMIT = 2.5  # [V] highest mr.voltage_max: the identified range of Table 2's damper
+
+
 def first_bad(array: np.ndarray, bad: np.ndarray) -> float:
     """The first offending value of `array` where the mask `bad` is set, as a float."""
     return float(array[bad].flat[0]) if array.ndim else float(array)
@@ -149,7 +152,8 @@ class MRParams(AbstractParams):
     Coefficients depend on the filtered coil voltage u (V): alpha = alpha_a + alpha_b u,
     c0 = c0a + c0b u, c1 = c1a + c1b u; du/dt = -eta (u - V). `voltage_min`/`voltage_max` bound
     the applied voltage V for which the model was identified (0-2.5 V); they are validity limits,
-    not physical constants, and are not differentiated.
+    not physical constants, and are not differentiated. `voltage_max` may be lowered but not
+    raised above `VOLTAGE_LIMIT` (2.5 V): beyond it the coefficients are extrapolated.
     """
 
     group: ClassVar[str] = "mr"
@@ -217,6 +221,12 @@ class MRParams(AbstractParams):
             raise ValueError(
                 f"invalid voltage range mr.voltage_min = {lo!r}, mr.voltage_max = {hi!r}: "
                 "must be finite with 0 <= voltage_min < voltage_max"
+            )
+        if hi > VOLTAGE_LIMIT:
+            raise ValueError(
+                f"mr.voltage_max = {hi!r} V is invalid: must be at most {VOLTAGE_LIMIT:g} V, the "
+                "range the MR coefficients were identified for (Yang et al. 2002; it may be "
+                "lowered, not raised)"
             )
         if not isinstance(self.c0a, jax.core.Tracer) and not isinstance(self.c1a, jax.core.Tracer):
             total = np.asarray(self.c0a) + np.asarray(self.c1a)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._output import atomic_savefig
+
 _LABELS = ("M1 front structure", "M2 engine", "M3 body", "M4 occupant cabin")
 
 
@@ -32,5 +34,5 @@ def plot_kinematics(trajectory, path: str, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_savefig(fig, path, dpi=120)
     plt.close(fig)

@@ -15,6 +15,7 @@ import numpy as np
 from . import __version__
 from . import _paper as paper
 from ._crash_metrics import CRASH_METRIC_NAMES, CRASH_METRIC_UNITS, G
+from ._output import atomic_write_text
 
 THRESHOLD_PCT = 1.0
 
@@ -210,7 +211,7 @@ def _fmt(value: float, unit: str) -> str:
 
 def write_report(results, out: Path) -> list[Path]:
     path = out / "report.md"
-    path.write_text(render(results))
+    atomic_write_text(path, render(results))
     return [path]
 
 

@@ -22,6 +22,7 @@ from ._api import peaks, simulate
 from ._crash_metrics import crash_metrics_from_histories, time_to_stop
 from ._figures import FIGURES, PaperHistories
 from ._models import BaseModel, ProposedModel
+from ._output import atomic_write_text, check_out_folder, output_folder
 
 KMH = 1.0 / 3.6
 HISTORY_POINTS = 3001  # 0.1 ms over 0.3 s
@@ -281,7 +282,9 @@ def write_tables(results: Results, out: Path) -> list[Path]:
     for number, rows in results.table_rows().items():
         csv_path, md_path = folder / f"table{number}.csv", folder / f"table{number}.md"
         tables.write_csv(rows, csv_path)
-        md_path.write_text(tables.markdown(rows, f"Table {number}: {tables.TABLE_TITLES[number]}"))
+        atomic_write_text(
+            md_path, tables.markdown(rows, f"Table {number}: {tables.TABLE_TITLES[number]}")
+        )
         written += [csv_path, md_path]
     return written
 
@@ -299,18 +302,20 @@ def write_figures(results: Results, out: Path) -> list[Path]:
 
 def reproduce(out, settings=None, progress=None) -> list[Path]:
     """Regenerate the paper's tables and figures and the deviation report under `out`;
-    returns the files written."""
+    returns the files written. Each file is written atomically, report.md last; the folder is
+    created only once the simulations are done (and removed again if writing fails before
+    anything is in it). `OutputError` before any work where `out` is not a usable folder."""
     from ._report_text import write_report
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_folder(out)
     say = progress or (lambda message: None)
     say("simulating the paper's scenarios")
     results = Results(settings=settings)
-    say("writing tables")
-    written = write_tables(results, out)
-    say("drawing figures")
-    written += write_figures(results, out)
-    say("writing the report")
-    written += write_report(results, out)
+    with output_folder(out):
+        say("writing tables")
+        written = write_tables(results, out)
+        say("drawing figures")
+        written += write_figures(results, out)
+        say("writing the report")
+        written += write_report(results, out)
     return written

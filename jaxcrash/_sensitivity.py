@@ -17,6 +17,7 @@ import numpy as np
 
 from ._api import crash_metrics, peaks
 from ._crash_metrics import CRASH_METRIC_NAMES
+from ._output import atomic_savefig
 from ._solve import DEFAULT_SETTINGS
 
 _PER_MASS = ("displacement_m", "displacement_time_s", "deceleration_ms2", "deceleration_time_s")
@@ -108,5 +109,5 @@ def plot_tornado(result: dict, path, top: int = 15) -> None:
     )
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)

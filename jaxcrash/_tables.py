@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _paper as paper
+from ._output import atomic_open
 
 COLUMNS = (
     "quantity",
@@ -260,7 +261,7 @@ def _cell(value) -> str:
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as handle:
+    with atomic_open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(COLUMNS)
         for row in rows:

@@ -9,17 +9,23 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import logging
 import math
 import os
 import sys
 import threading
 
+from ._api import CRASH_METRICS_POINTS as METRIC_POINTS
+from ._bounds import MAX_POINTS, MAX_POINTS_WHY
+from ._crash_metrics import t_end_range
+from ._inputs import MAX_SPEED_KMH
+from ._jsonout import strict_dumps
+
 G = 9.80665  # standard gravity [m/s^2], for decelerations shown in g
 KMH = 1.0 / 3.6  # m/s per km/h
 
 _MODELS = ("base", "proposed")
+T_END_RANGE = t_end_range(METRIC_POINTS)  # (lowest, highest) --t-end [s]
 
 
 class UsageError(Exception):
@@ -53,9 +59,53 @@ def _parse_speed_kmh(text: str) -> float:
         raise UsageError(
             f"--speed-kmh {text!r} is not a number: give the impact speed in km/h"
         ) from None
-    if not (math.isfinite(speed) and speed > 0):
-        raise UsageError(f"--speed-kmh {text} is invalid: must be a finite number > 0 (km/h)")
+    if not (math.isfinite(speed) and 0 < speed <= MAX_SPEED_KMH):
+        raise UsageError(
+            f"--speed-kmh {text} is invalid: must be > 0 and at most {MAX_SPEED_KMH:g} km/h "
+            "(the model's validity limit)"
+        )
     return speed
+
+
+def _parse_t_end(text: str) -> float:
+    """--t-end [s] within the crash metrics' range on their default grid (0.05-3.6 s)."""
+    t_end = _number("--t-end", text)
+    lo, hi = T_END_RANGE
+    if not (math.isfinite(t_end) and lo <= t_end < hi):
+        raise UsageError(
+            f"--t-end {text} is invalid: must satisfy {lo:g} s <= T < {hi:g} s (the crash "
+            f"metrics' grid of {METRIC_POINTS} points must hold the 50 ms ASI window and "
+            "resolve the 3 ms clip)"
+        )
+    return t_end
+
+
+def _parse_n_points(text: str) -> int:
+    """--n-points: a whole number within 2-MAX_POINTS."""
+    n = _number("--n-points", text)
+    if not (math.isfinite(n) and n.is_integer() and 2 <= n <= MAX_POINTS):
+        raise UsageError(
+            f"--n-points {text} is invalid: must be a whole number within 2-{MAX_POINTS:,} "
+            f"({MAX_POINTS_WHY})"
+        )
+    return int(n)
+
+
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _check_output_file(flag: str, path: str, suffixes: tuple[str, ...] | None = None) -> None:
+    """An output file a command will write: not a folder, in a folder that exists, and (for a
+    plot) ending in one of `suffixes`; else one `UsageError` line, before any work."""
+    if os.path.isdir(path):
+        raise UsageError(f"{flag} {path!r} is a folder: give a file name")
+    if suffixes is not None and os.path.splitext(path)[1].lower() not in suffixes:
+        raise UsageError(
+            f"{flag} {path!r} is invalid: the file name must end in {', '.join(suffixes)}"
+        )
+    folder = os.path.dirname(path) or "."
+    if not os.path.isdir(folder):
+        raise UsageError(f"{flag} {path!r} is invalid: folder {folder!r} does not exist")
 
 
 def _number(flag: str, text: str) -> float:
@@ -102,13 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--plot",
         metavar="FILE.png",
-        help="draw displacement, velocity and deceleration of the four masses to FILE.png",
+        help="draw displacement, velocity and deceleration of the four masses to FILE "
+        "(.png, .pdf or .svg)",
     )
     sim.add_argument(
         "--n-points",
         default="601",
         metavar="N",
-        help="number of equally spaced output times for --csv/--plot (default 601)",
+        help="number of equally spaced output times for --csv/--plot, a whole number "
+        f"within 2-{MAX_POINTS:,}: the solver steps onto every one (default 601)",
     )
     rep = sub.add_parser(
         "reproduce",
@@ -138,7 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Sample speeds, voltages and any parameters as the TOML config says (schema in "
             "the README), run them through the batch engine chunk by chunk (every finished "
             "chunk is written atomically) and write samples.parquet, summary.json and plots "
-            "into DIR. --resume continues an interrupted run from its last complete chunk."
+            "into DIR (summary.json last). --resume continues an interrupted run, keeping its "
+            "intact chunks; a DIR that holds another run is refused unless --resume or "
+            "--overwrite, and one locked by a running study always is."
         ),
     )
     _config_arguments(mc, "the study's config")
@@ -150,7 +204,13 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument(
         "--resume",
         action="store_true",
-        help="keep the chunks already in DIR and compute only the missing ones",
+        help="continue the run in DIR (its run.json must match: config, chunk size, "
+        "versions): keep its intact chunks, recompute missing or damaged ones",
+    )
+    mc.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the Monte Carlo run already in DIR (without it, such a DIR is refused)",
     )
     mc.add_argument(
         "--coordinator",
@@ -179,7 +239,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help='print {"metric", "value", "gradient", "elasticity"} as JSON',
     )
-    sens.add_argument("--plot", metavar="FILE.png", help="draw a tornado plot of the elasticities")
+    sens.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="draw a tornado plot of the elasticities (.png, .pdf or .svg)",
+    )
     cal = sub.add_parser(
         "calibrate",
         help="fit model parameters to peak values and time histories (TOML config)",
@@ -239,7 +303,8 @@ def _scenario_arguments(parser) -> None:
         "--speed-kmh",
         required=True,
         metavar="S",
-        help="impact speed into the rigid barrier [km/h], > 0",
+        help=f"impact speed into the rigid barrier [km/h], > 0 and at most {MAX_SPEED_KMH:g} "
+        "(the model's validity limit; the paper simulates 35-85)",
     )
     parser.add_argument(
         "--voltage",
@@ -253,10 +318,16 @@ def _scenario_arguments(parser) -> None:
         default=[],
         metavar="group.name=value",
         help="override a parameter in SI units, e.g. absorber.c3=30000 or "
-        "vehicle.M4=95 (repeatable; groups: vehicle, mr, absorber)",
+        "vehicle.M4=95 (repeatable; groups: vehicle, mr, absorber; mr.voltage_max may be "
+        "lowered, not raised above 2.5 V)",
     )
     parser.add_argument(
-        "--t-end", default="0.3", metavar="T", help="simulated duration [s], > 0 (default 0.3)"
+        "--t-end",
+        default="0.3",
+        metavar="T",
+        help=f"simulated duration [s], {T_END_RANGE[0]:g} <= T < {T_END_RANGE[1]:g}: the crash "
+        f"metrics' {METRIC_POINTS}-point grid must hold the 50 ms ASI window and resolve the "
+        "3 ms clip (default 0.3)",
     )
     parser.add_argument(
         "--preenergised",
@@ -300,15 +371,29 @@ def _format_table(model, speed_kmh, voltage, t_end, peaks, metrics) -> str:
         ]
     lines += ["", "crash-engineering metrics (vehicle body = M3, occupant = M4)"]
     m = metrics.to_dict()
+    from ._crash_metrics import UNDEFINED_REASONS
+
+    def undefined(label, name):  # a metric undefined for this crash (NaN), said in words
+        return f"  {label:<28}{'undefined':>10} ({UNDEFINED_REASONS[name]})"
+
+    stop = (
+        f"  time to stop                {m['time_to_stop_s']:>10.4f} s"
+        if math.isfinite(m["time_to_stop_s"])
+        else undefined("time to stop", "time_to_stop_s")
+    )
     lines += [
         f"  maximum dynamic crush       {m['max_crush_m']:>10.4f} m",
-        f"  time to stop                {m['time_to_stop_s']:>10.4f} s",
+        stop,
         f"  rebound velocity            {m['rebound_velocity_ms']:>10.3f} m/s",
         (
             f"  occupant 3 ms clip          {m['occupant_clip3ms_ms2']:>10.1f} m/s^2 "
             f"({m['occupant_clip3ms_ms2'] / G:.1f} g)"
         ),
-        f"  OLC                         {m['olc_ms2']:>10.1f} m/s^2 ({m['olc_ms2'] / G:.1f} g)",
+        (
+            f"  OLC                         {m['olc_ms2']:>10.1f} m/s^2 ({m['olc_ms2'] / G:.1f} g)"
+            if math.isfinite(m["olc_ms2"])
+            else undefined("OLC", "olc_ms2")
+        ),
         f"  ASI (longitudinal)          {m['asi']:>10.3f}",
     ]
     lines += [
@@ -319,9 +404,11 @@ def _format_table(model, speed_kmh, voltage, t_end, peaks, metrics) -> str:
 
 
 def _write_csv(path: str, trajectory) -> None:
+    from ._output import atomic_open
+
     columns = trajectory.columns()
     names = list(columns)
-    with open(path, "w", newline="") as handle:
+    with atomic_open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(names)
         for row in zip(*(columns[n] for n in names)):
@@ -331,15 +418,17 @@ def _write_csv(path: str, trajectory) -> None:
 def _simulate(args) -> int:
     import jaxcrash
 
-    n_points = _number("--n-points", args.n_points)
-    if not (n_points.is_integer() and n_points >= 2):
-        raise UsageError(f"--n-points {args.n_points} is invalid: must be an integer >= 2")
+    n_points = _parse_n_points(args.n_points)
+    if args.csv:
+        _check_output_file("--csv", args.csv)
+    if args.plot:
+        _check_output_file("--plot", args.plot, PLOT_SUFFIXES)
     model, speed_kmh, voltage, t_end = _scenario(args)
     speed = speed_kmh * KMH
     options = dict(t_end=t_end, preenergised=args.preenergised)
     peaks, metrics = jaxcrash.peaks_and_crash_metrics(model, speed, voltage, **options)
     if args.csv or args.plot:
-        trajectory = jaxcrash.simulate(model, speed, voltage, n_points=int(n_points), **options)
+        trajectory = jaxcrash.simulate(model, speed, voltage, n_points=n_points, **options)
         if args.csv:
             _write_csv(args.csv, trajectory)
         if args.plot:
@@ -347,7 +436,8 @@ def _simulate(args) -> int:
 
             plot_kinematics(trajectory, args.plot, title=f"{model.name} model, {speed_kmh:g} km/h")
     if args.json:
-        print(json.dumps({**peaks.to_dict(), "crash_metrics": metrics.to_dict()}, indent=2))
+        document = {**peaks.to_dict(), "crash_metrics": metrics.to_dict()}
+        print(strict_dumps(document, indent=2))  # an undefined metric is null
     else:
         print(_format_table(model, speed_kmh, voltage, t_end, peaks, metrics))
     return 0
@@ -357,8 +447,15 @@ def _scenario(args):
     """(model, speed [km/h], voltage [V], t_end [s]) from the common scenario arguments."""
     speed_kmh = _parse_speed_kmh(args.speed_kmh)
     voltage = _number("--voltage", args.voltage)
-    t_end = _number("--t-end", args.t_end)
-    return _build_model(args.model, args.param), speed_kmh, voltage, t_end
+    t_end = _parse_t_end(args.t_end)
+    model = _build_model(args.model, args.param)
+    if model.voltage_range is not None and math.isfinite(voltage):
+        lo, hi = model.voltage_range
+        if not lo <= voltage <= hi:
+            raise UsageError(f"--voltage {args.voltage} is invalid: must be within {lo:g}-{hi:g} V")
+    elif not math.isfinite(voltage):
+        raise UsageError(f"--voltage {args.voltage} is invalid: must be a finite number [V]")
+    return model, speed_kmh, voltage, t_end
 
 
 def _report(args) -> int:
@@ -429,9 +526,11 @@ def _montecarlo(args) -> int:
         args.out,
         chunk_size=chunk,
         resume=args.resume,
+        overwrite=args.overwrite,
         process_id=process_id,
         num_processes=processes,
         barrier=barrier,
+        group=args.coordinator,
     )
     if summary is not None:
         print(
@@ -445,6 +544,8 @@ def _montecarlo(args) -> int:
 def _sensitivity(args) -> int:
     from ._sensitivity import plot_tornado, sensitivity
 
+    if args.plot:
+        _check_output_file("--plot", args.plot, PLOT_SUFFIXES)
     model, speed_kmh, voltage, t_end = _scenario(args)
     if t_end != 0.3 or args.preenergised:
         raise UsageError("sensitivity uses t_end = 0.3 s and u(0) = 0: drop --t-end/--preenergised")
@@ -452,7 +553,7 @@ def _sensitivity(args) -> int:
     if args.plot:
         plot_tornado(result, args.plot)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(strict_dumps(result, indent=2))  # an undefined value (NaN) is null
         return 0
     print(
         f"jaxcrash sensitivity: {args.metric} = {result['value']:.6g} ({model.name} model, "
@@ -518,6 +619,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
+        from . import _runtime
+
+        if _runtime.setting_error is not None:
+            raise UsageError(_runtime.setting_error)
         return _COMMANDS[args.command](args)
     except (UsageError, ValueError) as error:
         print(f"jaxcrash: error: {error}", file=sys.stderr)
@@ -532,8 +637,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as error:  # a failed solve, reported without a traceback
         from ._api import SimulationError
+        from ._output import IncompleteRunError
 
-        if isinstance(error, SimulationError):
+        if isinstance(error, (SimulationError, IncompleteRunError)):
             print(f"jaxcrash: error: {error}", file=sys.stderr)
             return 1
         raise

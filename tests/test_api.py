@@ -222,10 +222,12 @@ def test_single_failure_raises():
 
 
 def test_non_finite_solution_is_never_silent():
+    """A barrier stiffness at the edge of float64 overflows the first step (a speed that
+    would do it is refused before the solve: `test_bad_inputs_raise_value_error`)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with pytest.raises(jc.SimulationError):
-            jc.peaks(jc.BaseModel(), 1e200, 0.0)
+        with pytest.raises(jc.SimulationError, match="non-finite"):
+            jc.peaks(jc.BaseModel().with_params({"vehicle.k": 1e308}), 10.0, 0.0)
 
 
 @pytest.mark.parametrize(

@@ -53,19 +53,19 @@ def test_csv_and_plot_are_written(tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--speed-kmh", "0"], "--speed-kmh 0 is invalid: must be a finite number > 0 (km/h)"),
+        (["--speed-kmh", "0"], "--speed-kmh 0 is invalid: must be > 0 and at most 200 km/h"),
         (["--speed-kmh", "-30"], "--speed-kmh -30 is invalid"),
         (["--speed-kmh", "nan"], "--speed-kmh nan is invalid"),
         (["--speed-kmh", "fast"], "--speed-kmh 'fast' is not a number"),
-        (["--speed-kmh", "35", "--voltage", "3"], "voltage 3.0 V is invalid: must be within 0-2.5 V"),
+        (["--speed-kmh", "35", "--voltage", "3"], "--voltage 3 is invalid: must be within 0-2.5 V"),
         (["--speed-kmh", "35", "--voltage", "x"], "--voltage 'x' is not a number"),
         (["--speed-kmh", "35", "--model", "truck"], "invalid choice: 'truck'"),
         (["--speed-kmh", "35", "--param", "absorber.c9=1"], "unknown parameter 'absorber.c9'"),
         (["--speed-kmh", "35", "--param", "vehicle.M4=-80"], "invalid parameter vehicle.M4 = -80.0"),
         (["--speed-kmh", "35", "--param", "c3"], "expected group.name=value"),
         (["--speed-kmh", "35", "--param", "absorber.c3=soft"], "the value must be a number"),
-        (["--speed-kmh", "35", "--t-end", "0"], "t_end 0.0 s is invalid"),
-        (["--speed-kmh", "35", "--t-end", "-1"], "t_end -1.0 s is invalid"),
+        (["--speed-kmh", "35", "--t-end", "0"], "--t-end 0 is invalid: must satisfy 0.05 s"),
+        (["--speed-kmh", "35", "--t-end", "-1"], "--t-end -1 is invalid"),
         (["--speed-kmh", "35", "--n-points", "1"], "--n-points 1 is invalid"),
         ([], "the following arguments are required: --speed-kmh"),
     ],
@@ -81,7 +81,7 @@ def test_bad_input_gives_one_line_and_exit_code_2(argv, message, capsys):
 def test_unwritable_output_is_a_clean_error(tmp_path, capsys):
     target = tmp_path / "missing-dir" / "h.csv"
     assert main(["simulate", "--speed-kmh", "35", "--csv", str(target)]) == 2
-    assert "cannot write" in capsys.readouterr().err
+    assert "does not exist" in capsys.readouterr().err  # refused before the simulation
 
 
 def _run(*args):
