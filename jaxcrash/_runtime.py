@@ -117,13 +117,13 @@ def cache_root() -> Path | None:
 def untrusted_reason(path: Path) -> str | None:
     """Why the folder `path` cannot hold caches (see the module doc), or None where it can.
     A missing folder is created first, owner-only (mode 700)."""
+    if path.exists() and not path.is_dir():
+        return "it is not a folder"
     try:
         path.mkdir(mode=0o700, parents=True, exist_ok=True)
         info = path.stat()
     except OSError as error:
         return f"it cannot be created or read ({error.strerror or error})"
-    if not stat.S_ISDIR(info.st_mode):
-        return "it is not a folder"
     if hasattr(os, "getuid"):
         if info.st_uid != os.getuid():
             return f"it is owned by user id {info.st_uid}, not by this user ({os.getuid()})"
@@ -134,8 +134,8 @@ def untrusted_reason(path: Path) -> str | None:
 
 @functools.cache
 def _trusted(path: Path) -> bool:
-    """Whether `path` and the folders above it up to the cache root pass `untrusted_reason`;
-    a folder that does not is reported once per process."""
+    """Whether the folder `path` passes `untrusted_reason` (remembered for the process, so a
+    folder that does not is reported once)."""
     reason = untrusted_reason(path)
     if reason is not None:
         log.warning("jaxcrash: cache folder %s is not used: %s; running without it", path, reason)
