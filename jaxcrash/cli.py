@@ -648,9 +648,9 @@ def main(argv: list[str] | None = None) -> int:
 def run() -> None:
     """The `jaxcrash` command: `main()`, then exit without tearing the interpreter down.
 
-    Tearing it down once JAX has run takes 0.3-0.4 s on a 2-core machine (a bare `import jax`
-    and one operation: 1.2 s to exit against 0.85 s), a seventh of a cached `jaxcrash simulate`;
-    clearing JAX's caches and backends first does not shorten it. Every file a command writes
+    Tearing it down once JAX has run is a noticeable part of a cached `jaxcrash simulate`
+    (measured in `benchmarks/README.md`), and clearing JAX's caches and backends first does
+    not shorten it. Every file a command writes
     is closed when it returns, so once the output streams and logging are flushed, nothing is
     lost by ending the process at once. Where another Python thread is still running, or the
     command ended by an exception (help, an unexpected error), the exit is the usual one."""
