@@ -79,7 +79,7 @@ def engine_run(n: int, seed: int = 0, settings: dict | None = None, warm: int | 
     import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash._solve import chunk_layout
+    from jaxcrash._engine.solve import chunk_layout
 
     speeds, volts = scenarios(n, seed)
     model = jc.ProposedModel()
@@ -245,7 +245,7 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
     import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash._adjoint import STORED_FROM_LANES
+    from jaxcrash._engine.adjoint import STORED_FROM_LANES
 
     speeds, volts = (jnp.asarray(a) for a in scenarios(n))
     model = jc.ProposedModel()
@@ -359,8 +359,9 @@ def flops_per_lane_step(lanes: int = 4096) -> float:
     import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash import _ensemble, _lanes
-    from jaxcrash._tracking import PeakTracking
+    from jaxcrash._engine import ensemble as _ensemble
+    from jaxcrash._engine import lanes as _lanes
+    from jaxcrash._engine.tracking import PeakTracking
 
     speeds, volts = (jnp.asarray(a) for a in scenarios(lanes))
     model = jc.ProposedModel()

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcrash as jc
-from jaxcrash._optimize import OptimizeConfig, optimize
+from jaxcrash.studies.optimize.run import OptimizeConfig, optimize
 
 KMH = 1.0 / 3.6
 ABSORBER = {f"absorber.{name}": {"low": 5e3, "high": 5e5} for name in ("k2", "k3", "c3")}

@@ -95,7 +95,7 @@ def atomic_write_bytes(path, data: bytes) -> None:
 def atomic_write_json(path, document) -> None:
     """Write `document` as strict JSON atomically (`jaxcrash._jsonout.strict_dumps`: NaN and
     infinities as null, NumPy values as Python ones; indented)."""
-    from ._jsonout import strict_dumps
+    from jaxcrash._jsonout import strict_dumps
 
     atomic_write_text(path, strict_dumps(document, indent=2) + "\n")
 

@@ -15,11 +15,11 @@ import os
 import sys
 import threading
 
-from ._api import CRASH_METRICS_POINTS as METRIC_POINTS
-from ._bounds import MAX_POINTS, MAX_POINTS_WHY
-from ._crash_metrics import t_end_range
-from ._inputs import MAX_SPEED_KMH
-from ._jsonout import strict_dumps
+from jaxcrash._engine.api import CRASH_METRICS_POINTS as METRIC_POINTS
+from jaxcrash._bounds import MAX_POINTS, MAX_POINTS_WHY
+from jaxcrash._model.crash_metrics import t_end_range
+from jaxcrash._engine.inputs import MAX_SPEED_KMH
+from jaxcrash._jsonout import strict_dumps
 
 G = 9.80665  # standard gravity [m/s^2], for decelerations shown in g
 KMH = 1.0 / 3.6  # m/s per km/h
@@ -371,7 +371,7 @@ def _format_table(model, speed_kmh, voltage, t_end, peaks, metrics) -> str:
         ]
     lines += ["", "crash-engineering metrics (vehicle body = M3, occupant = M4)"]
     m = metrics.to_dict()
-    from ._crash_metrics import UNDEFINED_REASONS
+    from jaxcrash._model.crash_metrics import UNDEFINED_REASONS
 
     def undefined(label, name):  # a metric undefined for this crash (NaN), said in words
         return f"  {label:<28}{'undefined':>10} ({UNDEFINED_REASONS[name]})"
@@ -404,7 +404,7 @@ def _format_table(model, speed_kmh, voltage, t_end, peaks, metrics) -> str:
 
 
 def _write_csv(path: str, trajectory) -> None:
-    from ._output import atomic_open
+    from jaxcrash._output import atomic_open
 
     columns = trajectory.columns()
     names = list(columns)
@@ -432,7 +432,7 @@ def _simulate(args) -> int:
         if args.csv:
             _write_csv(args.csv, trajectory)
         if args.plot:
-            from ._plot import plot_kinematics
+            from jaxcrash.studies.crash_report.kinematics import plot_kinematics
 
             plot_kinematics(trajectory, args.plot, title=f"{model.name} model, {speed_kmh:g} km/h")
     if args.json:
@@ -459,7 +459,7 @@ def _scenario(args):
 
 
 def _report(args) -> int:
-    from ._crash_report import crash_report
+    from jaxcrash.studies.crash_report.run import crash_report
 
     model, speed_kmh, voltage, t_end = _scenario(args)
     written = crash_report(
@@ -472,7 +472,7 @@ def _report(args) -> int:
 def _reproduce(args) -> int:
     import time
 
-    from ._reproduce import reproduce
+    from jaxcrash.studies.reproduce.run import reproduce
 
     start = time.perf_counter()
     written = reproduce(
@@ -498,8 +498,8 @@ def _whole(flag: str, text, minimum: int) -> int:
 
 
 def _montecarlo(args) -> int:
-    from ._mc_config import MonteCarloConfig
-    from ._montecarlo import run
+    from jaxcrash.studies.montecarlo.config import MonteCarloConfig
+    from jaxcrash.studies.montecarlo.run import run
 
     chunk = None if args.chunk_size is None else _whole("--chunk-size", args.chunk_size, 1)
     process_id, processes, barrier = 0, 1, None
@@ -542,7 +542,7 @@ def _montecarlo(args) -> int:
 
 
 def _sensitivity(args) -> int:
-    from ._sensitivity import plot_tornado, sensitivity
+    from jaxcrash.studies.sensitivity.run import plot_tornado, sensitivity
 
     if args.plot:
         _check_output_file("--plot", args.plot, PLOT_SUFFIXES)
@@ -566,7 +566,7 @@ def _sensitivity(args) -> int:
 
 
 def _calibrate(args) -> int:
-    from ._calibrate import calibrate, summary_line
+    from jaxcrash.studies.calibrate.run import calibrate, summary_line
 
     result, _ = calibrate(
         args.config, args.out, progress=lambda m: print(f"jaxcrash calibrate: {m}", file=sys.stderr)
@@ -576,7 +576,7 @@ def _calibrate(args) -> int:
 
 
 def _gsa(args) -> int:
-    from ._gsa import GSAConfig, run_gsa, summary_line
+    from jaxcrash.studies.gsa.run import GSAConfig, run_gsa, summary_line
 
     config = GSAConfig.from_file(args.config)
     summary = run_gsa(config, args.out, stream=sys.stderr)
@@ -585,7 +585,7 @@ def _gsa(args) -> int:
 
 
 def _optimize(args) -> int:
-    from ._optimize import OptimizeConfig, optimize
+    from jaxcrash.studies.optimize.run import OptimizeConfig, optimize
 
     config = OptimizeConfig.from_file(args.config)
     summary = optimize(
@@ -619,7 +619,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        from . import _runtime
+        from jaxcrash import _runtime
 
         if _runtime.setting_error is not None:
             raise UsageError(_runtime.setting_error)
@@ -636,8 +636,8 @@ def main(argv: list[str] | None = None) -> int:
         print("jaxcrash: interrupted", file=sys.stderr)
         return 130
     except Exception as error:  # a failed solve, reported without a traceback
-        from ._api import SimulationError
-        from ._output import IncompleteRunError
+        from jaxcrash._engine.api import SimulationError
+        from jaxcrash._output import IncompleteRunError
 
         if isinstance(error, (SimulationError, IncompleteRunError)):
             print(f"jaxcrash: error: {error}", file=sys.stderr)

@@ -48,7 +48,8 @@ def _free_compiled_code():
     them all, and the big reverse-mode compiles of the gradient tests then run with several
     GB already held (the persistent cache keeps later compiles cheap)."""
     yield
-    from jaxcrash import _gsa, _program_store
+    from jaxcrash.studies.gsa import run as _gsa
+    from jaxcrash._engine import program_store as _program_store
 
     _program_store.clear_memory()
     _gsa._COMPILED.clear()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash._metrics import STATUS_MAX_STEPS
+from jaxcrash._model.outputs import STATUS_MAX_STEPS
 
 KMH = 1.0 / 3.6
 SPEEDS = jnp.array([20.0, 56.0, 100.0]) * KMH

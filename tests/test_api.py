@@ -294,7 +294,7 @@ def test_an_implicit_solver_can_be_selected():
 
 
 def test_chunk_layout_is_balanced_and_explicit_sizes_are_kept():
-    from jaxcrash._solve import chunk_layout
+    from jaxcrash._engine.solve import chunk_layout
 
     assert chunk_layout(20_000, None, 2) == (3_334, 2)  # 6 equal ensembles, 3 per device
     assert chunk_layout(20_000, None, 1) == (4_000, 1)
@@ -305,7 +305,7 @@ def test_chunk_layout_is_balanced_and_explicit_sizes_are_kept():
 def test_automatic_ensembles_group_similar_lanes_and_keep_the_order(monkeypatch):
     """Automatic ensembles take the lanes sorted by voltage (then speed); results come back in
     the caller's order."""
-    from jaxcrash import _solve
+    from jaxcrash._engine import solve as _solve
 
     model = jc.ProposedModel()
     speeds = np.array([90.0, 25.0, 56.0, 40.0, 70.0]) * KMH
@@ -358,7 +358,7 @@ def test_a_short_last_group_of_ensembles_runs_on_every_device(monkeypatch):
     """Where the last group of ensembles has fewer than there are devices, its last ensemble is
     repeated on the idle devices: every group runs the program compiled for all of them
     (fewer devices would compile another), and the repeats are left out of the results."""
-    from jaxcrash import _solve
+    from jaxcrash._engine import solve as _solve
 
     n = len(jax.local_devices())
     if n < 2:
@@ -392,7 +392,8 @@ def test_small_ensembles_compile_for_speed_without_changing_results(monkeypatch)
     """Ensembles of up to `SMALL_ENSEMBLE` lanes are compiled with XLA's quick CPU options;
     those change the code XLA generates, not the arithmetic: the same ensemble compiled with
     XLA's defaults agrees to rounding."""
-    from jaxcrash import _lanes, _solve
+    from jaxcrash._engine import lanes as _lanes
+    from jaxcrash._engine import solve as _solve
 
     devices = jax.local_devices()[:1]
     quick = _solve.SMALL_ENSEMBLE_CPU_OPTIONS if devices[0].platform == "cpu" else None

@@ -17,9 +17,9 @@ import pytest
 import reference
 
 import jaxcrash as jc
-from jaxcrash._calibrate_config import CalibrationConfig
-from jaxcrash._calibrate_fit import Problem
-from jaxcrash._mc_config import ConfigError
+from jaxcrash.studies.calibrate.config import CalibrationConfig
+from jaxcrash.studies.calibrate.fit import Problem
+from jaxcrash.studies.montecarlo.config import ConfigError
 from jaxcrash.cli import main
 
 BASE = {k: float(v) for k, v in jc.BaseModel().params().items()}

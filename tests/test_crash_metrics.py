@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash._crash_metrics import (
+from jaxcrash._model.crash_metrics import (
     G,
     asi_longitudinal,
     clip_deceleration,

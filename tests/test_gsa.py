@@ -16,8 +16,8 @@ import reference
 import scipy.linalg
 from scipy import stats
 
-from jaxcrash._gsa import GSAConfig, dgsm_indices, poincare_constant, run_gsa
-from jaxcrash._mc_config import ConfigError, Distribution
+from jaxcrash.studies.gsa.run import GSAConfig, dgsm_indices, poincare_constant, run_gsa
+from jaxcrash.studies.montecarlo.config import ConfigError, Distribution
 from jaxcrash.cli import main
 
 METRIC = "deceleration_ms2_M4"

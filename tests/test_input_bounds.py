@@ -90,7 +90,7 @@ def test_thresholds_that_are_not_a_table_are_refused(tmp_path, capsys):
 
 def test_huge_monte_carlo_samples_are_refused_with_the_memory_bound(tmp_path, capsys):
     from jaxcrash._bounds import memory_limit
-    from jaxcrash._mc_config import MonteCarloConfig
+    from jaxcrash.studies.montecarlo.config import MonteCarloConfig
 
     cfg = _config(tmp_path, MC_BASE.replace("samples = 1024", "samples = 1000000000000"))
     out = tmp_path / "out"
@@ -158,7 +158,7 @@ def test_n_points_is_bounded_and_nothing_is_written(tmp_path, capsys, n_points):
 
 def test_the_points_bound_follows_the_solver_step_limit():
     from jaxcrash._bounds import DEFAULT_MAX_STEPS, MAX_POINTS
-    from jaxcrash._solve import SolverSettings
+    from jaxcrash._engine.solve import SolverSettings
 
     assert SolverSettings().max_steps == DEFAULT_MAX_STEPS and MAX_POINTS == DEFAULT_MAX_STEPS // 2
 
@@ -173,8 +173,8 @@ def test_t_end_outside_the_real_range_is_refused(capsys, t_end):
 
 def test_the_stated_t_end_range_is_the_real_one():
     """The CLI's range is t_end_range(601), and the windows resolve exactly inside it."""
-    from jaxcrash._api import CRASH_METRICS_POINTS
-    from jaxcrash._crash_metrics import (
+    from jaxcrash._engine.api import CRASH_METRICS_POINTS
+    from jaxcrash._model.crash_metrics import (
         ASI_WINDOW_S, CLIP_WINDOW_S, check_metrics_t_end, t_end_range, window_samples,
     )  # fmt: skip
 
@@ -335,7 +335,7 @@ def test_undefined_metrics_are_null_in_simulate_json_and_report_json(tmp_path, c
 
 
 def test_sensitivity_json_is_strict(monkeypatch, capsys):
-    import jaxcrash._sensitivity as sens
+    import jaxcrash.studies.sensitivity.run as sens
 
     def fake(model, speed, voltage, metric, settings=None):
         return {

@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import jaxcrash as jc
-from jaxcrash._mc_config import ConfigError, MonteCarloConfig
-from jaxcrash._montecarlo import ENSEMBLE, check_samples, draw_samples, wilson_interval
+from jaxcrash.studies.montecarlo.config import ConfigError, MonteCarloConfig
+from jaxcrash.studies.montecarlo.run import ENSEMBLE, check_samples, draw_samples, wilson_interval
 from jaxcrash.cli import main
 
 KMH = 1.0 / 3.6

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash._control import FeedbackLaw, SemiActiveModel, VoltageSchedule
-from jaxcrash._optimize import OptimizeConfig, optimize
-from jaxcrash._surrogates import bias_bound, laplace_bias, smooth_max
+from jaxcrash._model.control import FeedbackLaw, SemiActiveModel, VoltageSchedule
+from jaxcrash.studies.optimize.run import OptimizeConfig, optimize
+from jaxcrash._model.surrogates import bias_bound, laplace_bias, smooth_max
 from jaxcrash.cli import main
 
 KMH = 1.0 / 3.6

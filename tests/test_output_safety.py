@@ -16,9 +16,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from jaxcrash import _montecarlo
-from jaxcrash._mc_config import MonteCarloConfig, result_metrics
-from jaxcrash._montecarlo import ENSEMBLE, summarise, wilson_interval
+from jaxcrash.studies.montecarlo import run as _montecarlo
+from jaxcrash.studies.montecarlo.config import MonteCarloConfig, result_metrics
+from jaxcrash.studies.montecarlo.run import ENSEMBLE, summarise, wilson_interval
 from jaxcrash._output import (
     IncompleteRunError,
     OutputError,

@@ -1,4 +1,4 @@
-"""The program store (`jaxcrash._program_store`): an untraced one-device call is exported once,
+"""The program store (`jaxcrash._engine.program_store`): an untraced one-device call is exported once,
 reused by later calls and processes with the same results, and nothing read back is trusted
 blindly: no pickle, a file of another call or a damaged one is refused and made again."""
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash import _program_store as store
+from jaxcrash._engine import program_store as store
 
 KMH = 1 / 3.6
 
@@ -224,9 +224,9 @@ def _twice_in_new_processes(script: str, store_in):
 def test_a_new_process_reuses_the_program_without_tracing(store_in):
     """A second process loads the stored program (no trace of the solve; XLA's compilation
     from JAX's persistent cache) and gives the first process's answer. It never imports diffrax: `import jaxcrash` leaves
-    it until a solve is traced (`jaxcrash._solve`), and the first process needs it for that."""
+    it until a solve is traced (`jaxcrash._engine.solve`), and the first process needs it for that."""
     script = (
-        "import json, sys, jaxcrash as jc; from jaxcrash import _program_store as s; "
+        "import json, sys, jaxcrash as jc; from jaxcrash._engine import program_store as s; "
         "imported = 'diffrax' in sys.modules; "
         "p = jc.peaks(jc.ProposedModel(), 56 / 3.6, 2.5); "
         "print(json.dumps({'counts': dict(s.counts), 'peak': p.deceleration_ms2.tolist(), "
@@ -245,7 +245,7 @@ def test_a_stored_program_with_lapack_calls_runs_in_a_new_process(store_in):
     instead (its executable from JAX's cache) must fill it in first (without that, the call
     crashes the process)."""
     script = (
-        "import json, numpy as np, jax, jaxcrash; from jaxcrash import _program_store as s; "
+        "import json, numpy as np, jax, jaxcrash; from jaxcrash._engine import program_store as s; "
         "a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]); "
         "b = np.array([1.0, 2.0, 3.0]); "
         "x = s.stored_call(jax.numpy.linalg.solve, jax.devices()[0], (a, b)); "
@@ -273,7 +273,7 @@ def test_a_call_that_cannot_be_exported_runs_unstored_and_is_not_retried(store_i
 
 
 def test_staged_calls_are_stored_apart_and_match_one_program(store_in, monkeypatch):
-    """`peaks_and_crash_metrics` runs as two stages (`jaxcrash._solve.StagedChunk`): the solve
+    """`peaks_and_crash_metrics` runs as two stages (`jaxcrash._engine.solve.StagedChunk`): the solve
     and the metrics are two stored programs; a later process finds both (the metrics' key,
     made from the solve's output types, is the same whether the solve was compiled or
     loaded), and the results are those of the store off."""

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash import _paper as paper
-from jaxcrash import _tables as tables
+from jaxcrash.studies.reproduce import paper
+from jaxcrash.studies.reproduce import tables
 from jaxcrash.cli import main
 
 KMH = 1.0 / 3.6

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash._sensitivity import metric_function, sensitivity
+from jaxcrash.studies.sensitivity.run import metric_function, sensitivity
 from jaxcrash.cli import main
 
 KMH = 1.0 / 3.6
@@ -121,7 +121,7 @@ def test_reverse_mode_stacks_the_state_cotangents_instead_of_padding_them(model)
     import jax
     import jax.numpy as jnp
 
-    from jaxcrash import _lanes
+    from jaxcrash._engine import lanes as _lanes
 
     lanes = 3
     y = jnp.ones((model.state_size, lanes))

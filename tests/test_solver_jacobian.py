@@ -1,4 +1,4 @@
-"""The solver's per-lane Jacobian (`jaxcrash._imex.lane_jacobian`) against a dense forward-mode
+"""The solver's per-lane Jacobian (`jaxcrash._engine.imex.lane_jacobian`) against a dense forward-mode
 Jacobian of each lane's vector field (`jax.jacfwd`), with the state as one array and as a tuple
 of its rows (`by_rows`, the engine's default)."""
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash._ensemble import jacobian_pattern
-from jaxcrash._imex import lane_jacobian
-from jaxcrash._lanes import lane_vector_field, vector_field
+from jaxcrash._engine.ensemble import jacobian_pattern
+from jaxcrash._engine.imex import lane_jacobian
+from jaxcrash._engine.lanes import lane_vector_field, vector_field
 
 LANES = 6
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcrash._tracking import (
+from jaxcrash._engine.tracking import (
     PeakTracking,
     end_slopes_of_four_point_cubic,
     hermite_maximum,
