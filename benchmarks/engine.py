@@ -34,6 +34,12 @@ STARTUP_CALL = ("simulate", "--model", "proposed", "--speed-kmh", "35", "--volta
 STAGES = ("bumper", "mr", "spring", "piston")
 # Peaks on the dense output's cubic, with no deceleration control (`SolverSettings`).
 DENSE = {"peak_interpolation": "dense", "deceleration_tolerance": None}
+# The engine's largest automatic ensemble (`jaxcrash.SolverSettings`, `chunk_size`: "ensembles
+# of at most 4,096 lanes") and the smallest ensemble the default `jaxcrash.StoredStepsAdjoint`
+# takes (its `from_lanes`, default 1,024): documented values, stated here because the benchmark
+# uses only the package's public names.
+MAX_ENSEMBLE = 4_096
+STORED_FROM_LANES = 1_024
 
 
 def plural(n: int, word: str) -> str:
@@ -69,6 +75,17 @@ def worst_error(values, refs):
 # ---- methods ----------------------------------------------------------------------------------
 
 
+def ensemble_layout(lanes: int, chunk_size: int | None, devices: int) -> tuple[int, int]:
+    """(lanes per ensemble, devices used) of a batch of `lanes`, as `jaxcrash.SolverSettings`
+    documents `chunk_size`: None spreads the batch evenly over the devices in equal ensembles
+    of at most `MAX_ENSEMBLE` lanes; a size fixes them."""
+    if chunk_size is None:
+        rounds = -(-lanes // (devices * MAX_ENSEMBLE))
+        chunk_size = -(-lanes // (devices * rounds))
+    size = min(chunk_size, lanes)
+    return size, min(devices, -(-lanes // size))
+
+
 def engine_run(n: int, seed: int = 0, settings: dict | None = None, warm: int | None = None):
     """jaxcrash.peaks on n scenarios: (seconds, compile seconds, peak vectors of the first 200,
     steps).
@@ -79,13 +96,12 @@ def engine_run(n: int, seed: int = 0, settings: dict | None = None, warm: int | 
     import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash._engine.solve import chunk_layout
 
     speeds, volts = scenarios(n, seed)
     model = jc.ProposedModel()
     solver_settings = jc.SolverSettings(**(settings or {}))
     if warm is not None:
-        size, used = chunk_layout(n, solver_settings.chunk_size, jax.local_device_count())
+        size, used = ensemble_layout(n, solver_settings.chunk_size, jax.local_device_count())
         warm = min(n, size * used)
     else:
         warm = n
@@ -245,7 +261,6 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
     import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash._engine.adjoint import STORED_FROM_LANES
 
     speeds, volts = (jnp.asarray(a) for a in scenarios(n))
     model = jc.ProposedModel()
@@ -323,10 +338,12 @@ def gradient_costs(n: int, jacobian: bool = True, settings: dict | None = None) 
 
 def cli_startup(rounds: int = 3) -> dict:
     """Wall times [s] of `jaxcrash simulate` in a new process, `rounds` rounds of: cold (an
-    empty cache folder: traced and compiled), with the cache filled by that run (stored
-    programs and JAX's compilation cache), and with the cache turned off; and of
-    `import jaxcrash`. The cases are taken in turn, so that
-    a slow phase of the machine does not fall on one case only. {case: [seconds per round]}."""
+    empty cache folder: traced, its programs stored, XLA's compilation kept in JAX's cache),
+    cached (the same folder again: the stored programs read back, their compilation from JAX's
+    cache), and with the cache turned off (traced and compiled); and of `import jaxcrash`. The
+    cases are taken in turn, so that a slow phase of the machine does not fall on one case
+    only. {case: [seconds per round]}. (The program store against JAX's cache alone:
+    `benchmarks/startup.py`.)"""
     import tempfile
 
     exe = Path(sys.executable).with_name("jaxcrash")
@@ -347,36 +364,25 @@ def cli_startup(rounds: int = 3) -> dict:
     return out
 
 
-# ---- FLOPs ----------------------------------------------------------------------------------------
+# ---- FLOPs -------------------------------------------------------------------------------------
 
 
-def flops_per_lane_step(lanes: int = 4096) -> float:
-    """XLA's count of the floating-point operations of one engine step (solver and peak
-    tracker) per lane, from the compiled step's cost analysis."""
-    import diffrax as dfx
+def flops_per_lane_step(lanes: int = MAX_ENSEMBLE) -> float:
+    """XLA's count of the floating-point operations per lane of one ensemble's peak solve of
+    `lanes` lanes (`jaxcrash.peaks` compiled inside `jax.jit`, one ensemble), from the
+    compiled call's cost analysis. XLA counts a loop's body once, so this is one pass through
+    the solve's loop (a step of the solver and the peak tracker, the step-size control) and
+    the solve's setup: at least the work of one step."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     import jaxcrash as jc
-    from jaxcrash._engine import ensemble as _ensemble
-    from jaxcrash._engine import lanes as _lanes
-    from jaxcrash._engine.tracking import PeakTracking
 
     speeds, volts = (jnp.asarray(a) for a in scenarios(lanes))
     model = jc.ProposedModel()
-    y0 = _lanes.over_lanes(lambda m, s, v: m.initial_state(s, v))(model, speeds[None, :], volts)
-    y = y0 + 1e-3 * jnp.asarray(np.random.default_rng(0).normal(size=y0.shape))
-    term = dfx.ODETerm(_lanes.vector_field)
-    solver = PeakTracking(
-        _ensemble.resolved_solver(jc.SolverSettings(), model, lanes),
-        observe=_lanes.observe,
-        invariant=_lanes.energy,
-    )
-    args = (model, volts)
-    state = solver.init(term, 0.0, 0.3, y, args)
-    step = jax.jit(lambda y, st: solver.step(term, 0.0, 1e-4, y, args, st, False))
-    cost = step.lower(y, state).compile().cost_analysis()
+    settings = jc.SolverSettings(chunk_size=lanes)  # one ensemble of all the lanes
+    solve = jax.jit(lambda s, v: jc.peaks(model, s, v, settings=settings))
+    cost = solve.lower(speeds, volts).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return float(cost["flops"]) / lanes
 
@@ -603,8 +609,9 @@ def main():
         "",
         (
             "Proposed model, 0.3 s crash, speeds uniform 20-100 km/h, voltages uniform 0-2.5 V. "
-            f"Worst peak error: relative, over displacements, decelerations and stage forces of the "
-            f"first {n_ref} scenarios, against scipy Radau at rtol 1e-11 (`tests/reference.py`). "
+            "Worst peak error: relative, over displacements, decelerations and stage forces of "
+            f"the first {n_ref} scenarios, against scipy Radau at rtol 1e-11 "
+            "(`tests/reference.py`). "
             "Throughput excludes compilation. Default engine settings: "
             f"rtol {defaults.rtol:g}, atol {defaults.atol:g}, decelerations held to "
             f"{defaults.deceleration_tolerance:g}x the tolerances; the other rows change only "
@@ -724,7 +731,11 @@ def main():
         "",
         "## Start-up of `jaxcrash simulate` (new process, wall time)",
         "",
-        f"`{command}`, {rounds} with the cases in turn.",
+        f"`{command}`, {rounds} with the cases in turn. Cold: an empty cache folder (the "
+        "call traced, its programs stored, XLA's compilation kept in JAX's cache); cached: "
+        "the same folder again (the stored programs read back, their compilation from JAX's "
+        "cache); cache off: `JAXCRASH_CACHE=0` (traced and compiled). The program store "
+        "against JAX's cache alone: `RESULTS-startup.md` (`python benchmarks/startup.py`).",
         "",
         "| case | median [s] | lowest-highest [s] |",
         "|---|---:|---:|",
@@ -743,14 +754,18 @@ def main():
         "## Arithmetic intensity",
         "",
         (
-            f"XLA counts {flops:,.0f} floating-point operations per lane per step (solver and peak "
-            f"tracker, from the compiled step's cost analysis). At the measured "
-            f"{per_step_ns:,.0f} ns per lane-step on one device that is "
+            f"XLA counts {flops:,.0f} floating-point operations per lane for one pass through "
+            "the solve's loop (a step of the solver and the peak tracker, the step-size "
+            "control) and the solve's setup, from the cost analysis of `jaxcrash.peaks` "
+            f"compiled for one ensemble of {MAX_ENSEMBLE:,} lanes (XLA counts a loop's body "
+            "once): at least one step's work. At the measured "
+            f"{per_step_ns:,.0f} ns per lane-step on one device that is at most "
             f"{flops / per_step_ns:.2f} GFLOP/s; the float64 limit of one core is "
             f"{peak_gflops:.0f} GFLOP/s ({per_cycle} FLOP per cycle with {units} at "
-            f"{mhz:,.0f} MHz), so the engine reaches {100 * flops / per_step_ns / peak_gflops:.1f} % "
-            "of it. It is bound by memory traffic between XLA's CPU kernels and their overhead, "
-            "not by arithmetic (`README.md`)."
+            f"{mhz:,.0f} MHz), so the engine reaches at most "
+            f"{100 * flops / per_step_ns / peak_gflops:.1f} % of it. It is bound by memory "
+            "traffic between XLA's CPU kernels and their overhead, not by arithmetic "
+            "(`README.md`)."
         ),
         "",
     ]

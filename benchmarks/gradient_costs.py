@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from engine import machine
 
 import jaxcrash as jc
-from jaxcrash.studies.sensitivity.run import metric_function
+from jaxcrash.studies.metrics import metric_function
 
 KMH = 1.0 / 3.6
 

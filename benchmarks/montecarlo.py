@@ -151,8 +151,8 @@ def main():
         ),
         "",
         (
-            "| run | samples | wall time [s] | samples / s (wall) | samples / s (after compilation) "
-            "| peak RSS [MB] |"
+            "| run | samples | wall time [s] | samples / s (wall) "
+            "| samples / s (after compilation) | peak RSS [MB] |"
         ),
         "|---|---:|---:|---:|---:|---:|",
     ]
@@ -172,7 +172,8 @@ def main():
         "",
         (
             f"Speed-ups after compilation at {args.small:,} samples, against 1 device: 2 devices "
-            f"{two['steady'] / one['steady']:.2f}x, 2 processes {procs['steady'] / one['steady']:.2f}x. "
+            f"{two['steady'] / one['steady']:.2f}x, "
+            f"2 processes {procs['steady'] / one['steady']:.2f}x. "
             f"{args.samples:,} samples: {s['done']:,} done, {s['failed']:,} failed. Rates after "
             "compilation come from the write times of the chunk files (the first chunk left out)."
         ),

@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcrash as jc
-from jaxcrash.studies.optimize.run import OptimizeConfig, optimize
+from jaxcrash.studies.optimize import OptimizeConfig, optimize
 
-KMH = 1.0 / 3.6
+KMH = 1.0 / 3.6  # [m/s] per [km/h]
 ABSORBER = {f"absorber.{name}": {"low": 5e3, "high": 5e5} for name in ("k2", "k3", "c3")}
 STUDIES = {
     "passive": {"voltage": {"mode": "fixed", "value": 2.5}},
@@ -64,7 +64,8 @@ def main(argv=None) -> int:
         print(
             f"{mode}: objective {summary['objective_ratio']:.4f} of the paper's "
             f"({summary['improvement_pct']:.2f} % better), feasible {summary['feasible']}, "
-            f"{summary['wall_time_s']:.0f} s, gradient/forward {summary['gradient_to_forward']:.1f}",
+            f"{summary['wall_time_s']:.0f} s, gradient/forward "
+            f"{summary['gradient_to_forward']:.1f}",
             file=sys.stderr,
         )
 
@@ -103,7 +104,8 @@ def main(argv=None) -> int:
     lines.append("| mean | " + " | ".join(f"{np.mean(table[n]):.1f}" for n in names) + " |")
     lines += [
         "",
-        "| design | optimised variables | objective vs paper | feasible | wall [s] | gradient/forward |",
+        "| design | optimised variables | objective vs paper | feasible | wall [s] "
+        "| gradient/forward |",
         "|---|---|---:|---|---:|---:|",
     ]
     for mode, (_, summary) in summaries.items():
@@ -115,12 +117,10 @@ def main(argv=None) -> int:
     (out / "comparison.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: no backend to select
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for n in names:
         axes[0].plot(grid, table[n], "o-" if n in ("base", "paper") else "s--", label=n)
         axes[1].plot(grid, crush[n], "o-" if n in ("base", "paper") else "s--", label=n)

@@ -41,12 +41,17 @@ def main():
                          f_mr_N=float(proposed.force_N["mr"][i]),
                          e_mr_paper_J=float(proposed.mr_energy_paper_J[i])))
 
-    print(f"{'model':<9}{'km/h':>6}{'V':>6}{'x4 [m]':>9}{'decel4 [m/s^2]':>16}{'F_MR [kN]':>11}{'E_MR,paper [kJ]':>17}")
+    print(
+        f"{'model':<9}{'km/h':>6}{'V':>6}{'x4 [m]':>9}{'decel4 [m/s^2]':>16}{'F_MR [kN]':>11}"
+        f"{'E_MR,paper [kJ]':>17}"
+    )
     for r in rows:
         f = f"{r['f_mr_N'] / 1e3:11.2f}" if r["f_mr_N"] != "" else f"{'':11}"
         e = f"{r['e_mr_paper_J'] / 1e3:17.2f}" if r["e_mr_paper_J"] != "" else f"{'':17}"
         v = f"{r['voltage']:6.1f}" if r["voltage"] != "" else f"{'':6}"
-        print(f"{r['model']:<9}{r['speed_kmh']:6.0f}{v}{r['x4_m']:9.4f}{r['decel4_ms2']:16.2f}{f}{e}")
+        print(
+            f"{r['model']:<9}{r['speed_kmh']:6.0f}{v}{r['x4_m']:9.4f}{r['decel4_ms2']:16.2f}{f}{e}"
+        )
     with open(args.out, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()

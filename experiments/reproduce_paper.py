@@ -1,6 +1,6 @@
 """Regenerate the paper's Tables 4-8, Figs. 11-19 and the deviation report.
 
-The same code as `jaxcrash reproduce --out DIR` (`jaxcrash.studies.reproduce.run.reproduce`):
+The same code as `jaxcrash reproduce --out DIR` (`jaxcrash.studies.reproduce.reproduce`):
 
     python experiments/reproduce_paper.py [--out paper_reproduction]
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from jaxcrash.studies.reproduce.run import reproduce
+from jaxcrash.studies.reproduce import reproduce
 
 
 def main():

@@ -37,7 +37,9 @@ from jaxcrash._engine.solve import SolverSettings as SolverSettings
 from jaxcrash._model.surrogates import smooth_max as smooth_max
 from jaxcrash._model.trajectory import Trajectory as Trajectory
 
-__version__ = "0.1.0"
+from importlib.metadata import version as _version
+
+__version__ = _version("jaxcrash")  # the installed distribution's (pyproject.toml)
 
 
 def __getattr__(name):

@@ -11,7 +11,8 @@
   `%LOCALAPPDATA%\\jaxcrash` on Windows): JAX's persistent compilation cache in `xla/`, so a
   second process skips XLA's compilation (each entry naming its key: `jaxcrash._xla_cache`),
   and the engine's exported programs in `programs/`
-  (`jaxcrash._engine.program_store`), so it skips tracing as well. `JAXCRASH_CACHE=0` turns both off,
+  (`jaxcrash._engine.program_store`), so it skips tracing as well. `JAXCRASH_CACHE=0` turns
+  both off,
   `JAXCRASH_CACHE=/some/dir` puts them in `/some/dir/xla` and `/some/dir/programs`; a
   compilation cache folder the user configured in JAX (`jax_compilation_cache_dir`) is left
   alone.

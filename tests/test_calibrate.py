@@ -17,10 +17,10 @@ import pytest
 import reference
 
 import jaxcrash as jc
+from jaxcrash._toml import ConfigError
+from jaxcrash.cli import main
 from jaxcrash.studies.calibrate.config import CalibrationConfig
 from jaxcrash.studies.calibrate.fit import Problem
-from jaxcrash.studies.montecarlo.config import ConfigError
-from jaxcrash.cli import main
 
 BASE = {k: float(v) for k, v in jc.BaseModel().params().items()}
 SPEEDS_KMH = (35.0, 65.0)  # peak targets

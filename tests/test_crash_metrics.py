@@ -7,13 +7,14 @@ import pytest
 
 import jaxcrash as jc
 from jaxcrash._model.crash_metrics import (
-    G,
+    CRASH_METRIC_NAMES,
     asi_longitudinal,
     clip_deceleration,
     crash_metrics_from_histories,
     occupant_load_criterion,
     window_samples,
 )
+from jaxcrash._units import G
 
 KMH = 1.0 / 3.6
 T = np.linspace(0.0, 0.3, 3001)  # 0.1 ms
@@ -80,7 +81,7 @@ def test_metrics_are_batched():
     batch = crash_metrics_from_histories(T, *stacked)
     for k, p in enumerate(pulses):
         one = crash_metrics_from_histories(T, *as_masses(*p))
-        for name in jc._crash_metrics.CRASH_METRIC_NAMES:
+        for name in CRASH_METRIC_NAMES:
             assert float(getattr(batch, name)[k]) == pytest.approx(
                 float(getattr(one, name)), rel=1e-12
             )
@@ -110,7 +111,7 @@ def test_simulated_metrics_agree_with_the_peaks():
     )
     one = jc.crash_metrics(model, speeds[1], 2.5)
     d = one.to_dict()
-    assert list(d) == list(jc._crash_metrics.CRASH_METRIC_NAMES)
+    assert list(d) == list(CRASH_METRIC_NAMES)
     for name, value in d.items():
         assert value == pytest.approx(float(getattr(metrics, name)[1]), rel=1e-4, abs=1e-9)
 
@@ -131,7 +132,7 @@ def test_peaks_and_metrics_from_one_solve_agree_with_their_own_solves(model):
         np.testing.assert_allclose(p.force_N[stage], force, rtol=1e-4)
     np.testing.assert_allclose(p.deceleration_time_s, p_alone.deceleration_time_s, atol=5e-4)
     np.testing.assert_array_equal(p.status, 0)
-    for name in jc._crash_metrics.CRASH_METRIC_NAMES:
+    for name in CRASH_METRIC_NAMES:
         np.testing.assert_allclose(
             getattr(metrics, name), getattr(metrics_alone, name), rtol=1e-4, atol=1e-9
         )

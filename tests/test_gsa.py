@@ -16,9 +16,11 @@ import reference
 import scipy.linalg
 from scipy import stats
 
-from jaxcrash.studies.gsa.run import GSAConfig, dgsm_indices, poincare_constant, run_gsa
-from jaxcrash.studies.montecarlo.config import ConfigError, Distribution
 from jaxcrash.cli import main
+from jaxcrash.studies.gsa.config import GSAConfig
+from jaxcrash.studies.gsa.indices import dgsm_indices, poincare_constant
+from jaxcrash.studies.gsa.run import run_gsa
+from jaxcrash.studies.montecarlo.config import ConfigError, Distribution
 
 METRIC = "deceleration_ms2_M4"
 # mr.k0 (2 N/m, next to kN/m forces) is negligible: its indices and bound must be ~0.

@@ -303,7 +303,7 @@ def _strict(text):
 
 
 def test_strict_dumps_maps_every_non_finite_value_to_null():
-    from jaxcrash._jsonout import strict_dumps
+    from jaxcrash._output.formats import strict_dumps
 
     doc = {"a": float("nan"), "b": [np.float64("inf"), 1.5], "c": np.array([np.nan, 2.0]),
            "d": (np.float32(-np.inf),), "e": np.int64(3)}  # fmt: skip
@@ -335,7 +335,7 @@ def test_undefined_metrics_are_null_in_simulate_json_and_report_json(tmp_path, c
 
 
 def test_sensitivity_json_is_strict(monkeypatch, capsys):
-    import jaxcrash.studies.sensitivity.run as sens
+    import jaxcrash.studies.sensitivity as sens
 
     def fake(model, speed, voltage, metric, settings=None):
         return {

@@ -14,9 +14,10 @@ import pyarrow.parquet as pq
 import pytest
 
 import jaxcrash as jc
-from jaxcrash.studies.montecarlo.config import ConfigError, MonteCarloConfig
-from jaxcrash.studies.montecarlo.run import ENSEMBLE, check_samples, draw_samples, wilson_interval
 from jaxcrash.cli import main
+from jaxcrash.studies.montecarlo.config import ConfigError, MonteCarloConfig
+from jaxcrash.studies.montecarlo.report import wilson_interval
+from jaxcrash.studies.montecarlo.run import ENSEMBLE, check_samples, draw_samples
 
 KMH = 1.0 / 3.6
 CONFIG = """

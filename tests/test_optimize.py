@@ -16,9 +16,9 @@ import pytest
 
 import jaxcrash as jc
 from jaxcrash._model.control import FeedbackLaw, SemiActiveModel, VoltageSchedule
-from jaxcrash.studies.optimize.run import OptimizeConfig, optimize
 from jaxcrash._model.surrogates import bias_bound, laplace_bias, smooth_max
 from jaxcrash.cli import main
+from jaxcrash.studies.optimize import OptimizeConfig, optimize
 
 KMH = 1.0 / 3.6
 TIGHT = jc.SolverSettings(rtol=1e-9, atol=1e-11)

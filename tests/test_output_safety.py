@@ -10,15 +10,13 @@ import shutil
 import socket
 import subprocess
 import sys
+from importlib import import_module
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from jaxcrash.studies.montecarlo import run as _montecarlo
-from jaxcrash.studies.montecarlo.config import MonteCarloConfig, result_metrics
-from jaxcrash.studies.montecarlo.run import ENSEMBLE, summarise, wilson_interval
 from jaxcrash._output import (
     IncompleteRunError,
     OutputError,
@@ -27,6 +25,11 @@ from jaxcrash._output import (
     atomic_write_text,
 )
 from jaxcrash.cli import main
+from jaxcrash.studies.montecarlo.config import MonteCarloConfig, result_metrics
+from jaxcrash.studies.montecarlo.report import summarise, wilson_interval
+from jaxcrash.studies.montecarlo.run import ENSEMBLE
+
+_montecarlo = import_module("jaxcrash.studies.montecarlo.run")  # the module, not its `run`
 
 # a short crash (t_end 0.1 s) keeps each 512-lane chunk cheap; two chunks of one ensemble
 STUDY = """
@@ -226,7 +229,7 @@ def test_missing_chunks_at_the_merge_are_one_line_exit_1(copy, configs, capsys, 
     def failing(*args, **kwargs):
         raise IncompleteRunError("1 chunk(s) in X missing or damaged (first: 1): run again")
 
-    monkeypatch.setattr(_montecarlo, "run", failing)
+    monkeypatch.setattr("jaxcrash.studies.montecarlo.run", failing)  # what the CLI calls
     assert run_mc(configs / "study.toml", copy.parent / "other") == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "missing or damaged" in err

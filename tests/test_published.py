@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import reference as R
 
 import jaxcrash as jc
-import reference as R
 
 TABLE6_KMH = (35.0, 45.0, 65.0, 85.0)
 TABLE6_KN = (100.24, 128.88, 186.16, 243.44)

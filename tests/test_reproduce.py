@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash.studies.reproduce import paper
-from jaxcrash.studies.reproduce import tables
+from jaxcrash._model.crash_metrics import CRASH_METRIC_NAMES
 from jaxcrash.cli import main
+from jaxcrash.studies.reproduce import paper, tables
 
 KMH = 1.0 / 3.6
 
@@ -175,7 +175,7 @@ def test_crash_report_command(tmp_path, capsys):
     for name in ("report.md", "report.json", "kinematics.png", "forces.png", "energy.png"):
         assert (out / name).stat().st_size > 0
     doc = json.loads((out / "report.json").read_text())
-    assert set(doc["crash_metrics"]) == set(jc._crash_metrics.CRASH_METRIC_NAMES)
+    assert set(doc["crash_metrics"]) == set(CRASH_METRIC_NAMES)
     # The report's peaks and metrics come from one solve (`peaks_and_crash_metrics`), whose
     # steps land on the metrics' grid: exactly that solve's, and `peaks`' to its accuracy.
     direct, metrics = jc.peaks_and_crash_metrics(jc.ProposedModel(), 56 * KMH, 2.5)

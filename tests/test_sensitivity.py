@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
-from jaxcrash.studies.sensitivity.run import metric_function, sensitivity
 from jaxcrash.cli import main
+from jaxcrash.studies.metrics import metric_function
+from jaxcrash.studies.sensitivity.run import sensitivity
 
 KMH = 1.0 / 3.6
 TIGHT = jc.SolverSettings(rtol=1e-9, atol=1e-11)  # finite differences need a smooth simulator
@@ -113,9 +114,10 @@ def test_cli_json_and_bad_metric(tmp_path, capsys):
 def test_reverse_mode_stacks_the_state_cotangents_instead_of_padding_them(model):
     # The reverse pass of the right-hand side, the observables and the energy, as the engine
     # evaluates them over lanes. Reading a state entry by indexing transposes into a padding
-    # of the whole (state, lanes) array: one per entry read, which made gradients cost 12-18x
-    # the forward pass (benchmarks/README.md). Read through jnp.unstack, the cotangents are
-    # stacked once. One padding remains: the accelerations' slice of the right-hand side.
+    # of the whole (state, lanes) array: one per entry read, which made gradients cost many
+    # times the forward pass (docs/decisions/0008-state-rows.md). Read through jnp.unstack, the
+    # cotangents are stacked once. One padding remains: the accelerations' slice of the
+    # right-hand side.
     import re
 
     import jax

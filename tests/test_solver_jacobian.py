@@ -1,6 +1,6 @@
-"""The solver's per-lane Jacobian (`jaxcrash._engine.imex.lane_jacobian`) against a dense forward-mode
-Jacobian of each lane's vector field (`jax.jacfwd`), with the state as one array and as a tuple
-of its rows (`by_rows`, the engine's default)."""
+"""The solver's per-lane Jacobian (`jaxcrash._engine.imex.lane_jacobian`) against a dense
+forward-mode Jacobian of each lane's vector field (`jax.jacfwd`), with the state as one array
+and as a tuple of its rows (`by_rows`, the engine's default)."""
 
 import jax
 import jax.numpy as jnp

@@ -18,8 +18,8 @@ cotangent back to the start. Against diffrax's recursive checkpointing
   the differentiated step, recomputed without derivatives, so that each boundary's model
   evaluation is differentiated once.
 
-The gradient is that of the same discrete steps. `benchmarks/README.md` ("Gradients") has the
-measurements.
+The gradient is that of the same discrete steps (its measured cost and accuracy:
+`benchmarks/GRADIENTS.md`).
 
 **Where a peak occurred.** The maxima are running maxima over the steps; a peak's cotangent
 belongs to the step in which the forward pass found it, the step k with t_k-1 < t* <= t_k
@@ -290,10 +290,9 @@ class StoredStepsAdjoint(dfx.AbstractAdjoint):
       step limit. None (default): as many as `STORE_BYTES` (32 MiB) holds, at least
       `MIN_STORED_STEPS` (1,024), at most the solve's `max_steps`. A stored step takes 8 bytes
       per state row and lane (160 bytes per lane for the crash models), so one scenario gets
-      the solve's whole `max_steps` and an ensemble of 512 lanes 1,024 steps (84 MB). The
-      crash solves take 100-250 steps at the default tolerances and about 1,250 at
-      `rtol=1e-9`; the room is also paid for in time (the buffer is filled before the solve),
-      so it is kept small for large ensembles (`benchmarks/README.md`).
+      the solve's whole `max_steps` and an ensemble of 512 lanes 1,024 steps. The room is
+      also paid for in time (the buffer is filled before the solve), so it is kept small for
+      large ensembles; tight tolerances need more steps than the default room.
     - `from_lanes`: ensembles of fewer lanes are handed to the recursive checkpointing, which
       is the faster of the two there. None (default): `STORED_FROM_LANES` (1,024); 1 takes
       every covered solve.

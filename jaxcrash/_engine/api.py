@@ -148,7 +148,7 @@ def _run(chunk_fn, model, speed, voltage, extra, settings, preenergised, shape):
     if not shape:
         result = jax.tree.map(lambda leaf: leaf[0], result)
     # Host results onto the device without an operation to compile (`jnp.asarray` of a NumPy
-    # array compiles one per dtype, as indexing a device array does per shape: ~10 ms each).
+    # array compiles one per dtype, as indexing a device array does per shape).
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(result))
     return result if traced else jax.device_put(result)
 
@@ -306,9 +306,9 @@ def crash_metrics(
     `docs/model.md`).
 
     Arguments as for `peaks`; the metrics come from the solution on `n_points` equally spaced
-    times over [0, t_end] (default 0.5 ms apart; against a 0.05 ms grid the 3 ms clip is then
-    within 4e-4 relative and the other metrics within 1e-4, and the cost is about a quarter of
-    a 0.1 ms grid's: each saved time costs as much as a few solver steps). Batches run in
+    times over [0, t_end] (default 0.5 ms apart: fine enough for the 3 ms clip and the 50 ms
+    ASI window; each saved time costs about as much as a few solver steps, and the accuracy
+    of the default grid against a finer one is in `benchmarks/RESULTS.md`). Batches run in
     ensembles of at most 512 lanes unless
     `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
@@ -348,9 +348,8 @@ def peaks_and_crash_metrics(
     from shorter steps than those of `peaks` and agree with them to the solver's accuracy.
     The deceleration error control of `settings` applies, as in `peaks`; for reverse-mode
     gradients use `peaks` and `crash_metrics` (see `jaxcrash._engine.solve.chunk_trajectory`).
-    It saves compilation, not run time: for a batch the two separate solves run faster
-    (4,096 scenarios in ensembles of 512: 2,255-2,401 against 1,969-2,005 scenarios/s),
-    because the peak tracker then works on every one of the grid's short steps.
+    It saves compilation, not run time: for a batch the two separate solves run faster,
+    because the peak tracker here works on every one of the grid's short steps.
     """
     model, speed, voltage, grid, settings, shape = _metrics_inputs(
         model, speed, voltage, t_end, n_points, settings

@@ -1,9 +1,10 @@
 """One ensemble solve with diffrax: the solver, its step-size controller, the solve and each
 lane's status.
 
-`jaxcrash._engine.solve` cuts a batch into ensembles and calls in here, inside the traced function of
-each ensemble; this module (and so diffrax) is imported only then, so `import jaxcrash` and a
-call whose compiled program is stored (`jaxcrash._engine.program_store`) need no diffrax.
+`jaxcrash._engine.solve` cuts a batch into ensembles and calls in here, inside the traced
+function of each ensemble; this module (and so diffrax) is imported only then, so
+`import jaxcrash` and a call whose compiled program is stored
+(`jaxcrash._engine.program_store`) need no diffrax.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def resolved_solver(settings, model, lanes: int) -> dfx.AbstractSolver:
         method=settings.method,
         unroll_stages=not small,
         dense_factor=small,
-        by_rows=True,  # `vector_field` takes the state's rows too: a Jacobian at a third of the cost
+        by_rows=True,  # `vector_field` takes the state's rows too: a cheaper Jacobian
         rate_tolerance=(
             None if settings.deceleration_tolerance is None else (settings.rtol, settings.atol)
         ),
@@ -178,8 +179,8 @@ def _stats(solution: dfx.Solution, lanes: int) -> dict:
 
 
 def tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts):
-    """The tracked ensemble solve of `jaxcrash._engine.solve.chunk_peaks` (`ts` None: only the end is
-    saved) and `chunk_history_and_peaks` (the steps land on the times `ts`, which are saved):
+    """The tracked ensemble solve of `jaxcrash._engine.solve.chunk_peaks` (`ts` None: only the
+    end is saved) and `chunk_history_and_peaks` (the steps land on the times `ts`, which are saved):
     (saved states, tracked maxima (Q, N), final states (state, N), status (N,), stats)."""
     lanes = speed.shape[0]
     inner = resolved_solver(settings, model, lanes)

@@ -283,8 +283,8 @@ def dense_inverse(entries: dict, scale, pattern: SparsityPattern):
     slower to run than `lu_factor` for thousands of lanes, much faster to compile (single
     scenarios and small batches). Every solve with it is then one product
     (`dense_inverse_solve`) instead of two triangular loops. Plain array operations, so the
-    program makes no LAPACK call (a LAPACK call needs scipy imported to run, 0.25 s of a
-    start-up)."""
+    program makes no LAPACK call (a LAPACK call needs scipy imported to run, which a start-up
+    would then pay for)."""
     n = pattern.n
     zero = jnp.zeros_like(next(iter(entries.values())))
     jac = jnp.stack([jnp.stack([entries.get((i, j), zero) for j in range(n)]) for i in range(n)])

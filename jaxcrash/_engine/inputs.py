@@ -35,7 +35,7 @@ def as_float_array(name: str, value) -> np.ndarray:
     return array
 
 
-MAX_SPEED_KMH = 200.0  # highest impact speed accepted [km/h] (README, docs/model.md)
+MAX_SPEED_KMH = 200.0  # highest impact speed accepted [km/h] (docs/model.md)
 MAX_SPEED = MAX_SPEED_KMH / 3.6  # [m/s]
 
 

@@ -17,9 +17,9 @@ from jaxcrash._model.outputs import observables, total_energy
 SMALL_ENSEMBLE = 64  # lanes up to which an ensemble is compiled for a short compile
 
 # XLA options of the small ensembles' compilations on the CPU: XLA's older loop emitters and no
-# LLVM optimisation halve the compile of a one-lane solve (7.8 s -> 3.8 s cold, the bulk of a
-# cold `jaxcrash simulate`), for a run time within 15 % at up to 64 lanes
-# (`benchmarks/README.md`). Large ensembles keep XLA's defaults: they run about 8 % faster.
+# LLVM optimisation shorten the compile of a one-lane solve (the bulk of a cold `jaxcrash
+# simulate`) for a slightly slower run at up to SMALL_ENSEMBLE lanes; large ensembles keep
+# XLA's defaults, which run faster (measured: docs/decisions/).
 SMALL_ENSEMBLE_CPU_OPTIONS = {
     "xla_cpu_use_fusion_emitters": False,
     "xla_backend_optimization_level": 0,

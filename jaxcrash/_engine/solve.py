@@ -8,10 +8,10 @@ handful of vectorised array operations over all lanes instead of N separate solv
 what makes the naive batched solve slow). The model's own `vector_field` is mapped over the
 lanes; there is no second copy of the model.
 
-Default solver: `LinearImplicitARK` (`jaxcrash._engine.imex`), Kennedy and Carpenter's ARK4(3)6L[2]SA
-with each lane's Jacobian of the dynamic state implicit and the remainder explicit, under a PID
-step-size controller whose error norm is the worst lane's RMS over the dynamic state (see
-`benchmarks/README.md` and `benchmarks/RESULTS.md` for the measurements behind the choice).
+Default solver: `LinearImplicitARK` (`jaxcrash._engine.imex`), Kennedy and Carpenter's
+ARK4(3)6L[2]SA with each lane's Jacobian of the dynamic state implicit and the remainder
+explicit, under a PID step-size controller whose error norm is the worst lane's RMS over the
+dynamic state (the decision and its measurements: `docs/decisions/`, `benchmarks/RESULTS.md`).
 Large batches are cut into ensembles of bounded size (bounded memory), run one after another;
 with several local devices each device integrates one ensemble at a time (`shard_map`), with
 its own step sizes.
@@ -21,8 +21,8 @@ Failures never raise inside the solve: each lane gets a status code
 
 This module holds the settings and cuts a batch into ensembles across the devices; the solve of
 one ensemble is in `jaxcrash._engine.ensemble`, and the model's functions mapped over the lanes in
-`jaxcrash._engine.lanes`. `jaxcrash._engine.ensemble` imports diffrax (with optimistix and lineax, about a
-third of `import jaxcrash` otherwise), so it is imported only when an ensemble's solve is
+`jaxcrash._engine.lanes`. `jaxcrash._engine.ensemble` imports diffrax (with optimistix and
+lineax, a large share of an import's time), so it is imported only when an ensemble's solve is
 traced: a call whose compiled program is stored (`jaxcrash._engine.program_store`) never needs it.
 """
 
@@ -71,33 +71,27 @@ class SolverSettings(eqx.Module):
       batches run ensemble after ensemble: memory stays bounded.
     - `deceleration_tolerance`: the decelerations (the velocities' rates) are also held to this
       multiple of `rtol`/`atol` (default 10); None: only the state is. Without it a
-      deceleration peak in the fast transient right after impact (M2's, at about 0.3 ms) can
-      be off by a few 1e-4 in the base model. Single scenarios at rtol 1e-6, worst peak error
-      against scipy Radau at rtol 1e-11 (both models, 20-100 km/h, 0 and 2.5 V): 1 gives
-      about 1e-5 for twice the steps of 10; 10 gives 6e-5; 30 gives 9e-5
-      (`benchmarks/README.md`); on a finer grid (the base model every 5 km/h, the proposed
-      model every 10 km/h at 0 to 2.5 V in steps of 0.625 V) 10 gives 8.2e-5. Lanes of a
-      larger ensemble share smaller steps and are more accurate. It applies to peak solves
+      deceleration peak in the fast transient right after impact (M2's) is located less
+      accurately than the state; smaller multiples are more accurate for more steps (the
+      measured trade-off: `benchmarks/RESULTS.md`, `docs/decisions/`). Lanes of a larger
+      ensemble share smaller steps and are more accurate. It applies to peak solves
       (`peaks`, `peaks_and_crash_metrics`); history solves (`simulate`, `crash_metrics`) step
       onto every output time and run without it (see `chunk_trajectory`).
     - `peak_interpolation`: the cubic a peak is located on inside a step, in peak solves:
       `"hermite"` (default: end values and exact end slopes) or `"dense"` (end values and two
       inner values on the solver's dense output; see `jaxcrash._engine.tracking`). The dense cubic
-      needs no deceleration control: with `deceleration_tolerance=None` its worst error on
-      the finer grid above is the default's (8.0e-5 against 8.2e-5) with about 25 % fewer
-      steps; its batch error is about twice the default's (4.4e-5 against 2.3e-5), and a
-      20,000-scenario batch runs 1.25-1.4x faster (`benchmarks/RESULTS.md`). Each step costs
-      more (two more model evaluations). For forward runs only: without the deceleration
-      control its reverse-mode derivatives of deceleration peaks are far less accurate (M4's
-      with respect to M4's mass at 56 km/h, 2.5 V: 3.8e-2 relative error against 5.5e-4 for
-      the default; `benchmarks/README.md`).
+      needs no deceleration control: with `deceleration_tolerance=None` it reaches the
+      default's worst error with fewer steps, each costing two more model evaluations
+      (errors and throughput: `benchmarks/RESULTS.md`). For forward runs only: without the
+      deceleration control its reverse-mode derivatives of deceleration peaks are far less
+      accurate.
     - `adjoint`: how reverse-mode gradients are taken, a diffrax adjoint. None (default): the
       engine's `jaxcrash.StoredStepsAdjoint()` (`jaxcrash._engine.adjoint`). For peak solves of
       ensembles of 1,024 lanes or more, its forward pass stores the accepted steps and its
-      backward pass goes back over them one step at a time: a batch-mean peak's gradient cost
-      3.4-4.4x the forward pass at 1,024-4,096 lanes, where diffrax's recursive checkpointing
-      (`diffrax.RecursiveCheckpointAdjoint()`) took 4.7-6.8x (`benchmarks/README.md`).
-      Smaller ensembles, where the recursive checkpointing is faster, and the solves the
+      backward pass goes back over them one step at a time, cheaper there than diffrax's
+      recursive checkpointing (`diffrax.RecursiveCheckpointAdjoint()`; the measured costs:
+      `benchmarks/GRADIENTS.md`). Smaller ensembles, where the recursive checkpointing is
+      faster, and the solves the
       adjoint does not cover (saved histories, other solvers) go to the recursive
       checkpointing. Such a differentiated solve has room for at least 1,024 steps (a single
       scenario: `max_steps`); beyond that its lanes are flagged as having hit the step limit.
@@ -153,11 +147,10 @@ def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
     steps are made to land on every time of `ts`, so no interpolation is involved.
 
     The deceleration error control is off here (it serves the located peaks of `chunk_peaks`):
-    with it, reverse-mode gradients of saved histories were off by up to 0.3 % against
-    forward mode and finite differences (x3 at 0.1 s against vehicle.c, 601 saved times),
-    while storing every step for the backward pass made them exact: the checkpointed
-    backward pass's recomputation of the forward steps does not follow the same steps. Without
-    it they agree to 1e-7 (`tests/test_sensitivity.py`)."""
+    with it, reverse-mode gradients of saved histories disagree with forward mode and finite
+    differences, because the checkpointed backward pass's recomputation of the forward steps
+    does not follow the same steps. Without it they agree to the tolerance
+    `tests/test_sensitivity.py` asserts."""
     from jaxcrash._engine.ensemble import trajectory_solve  # see the module doc
 
     return trajectory_solve(model, speed, voltage, ts, settings, preenergised)
@@ -349,12 +342,11 @@ def run_in_chunks(
     With automatic ensembles (`settings.chunk_size` None) and more than one of them, the lanes
     are first sorted by `sort_keys` ((lanes,) arrays, the last one first): lanes of one
     ensemble share their steps, and similar lanes need their small steps at the same times
-    (sorted by voltage, 20,000 random scenarios took 14 % fewer steps).
+    (fewer steps in all).
 
     Memory: outside a trace, each ensemble's outputs are written straight into their places
     in preallocated host arrays, so a batch holds its outputs once, not as a list of pieces,
-    their concatenation and its reordering (1,000,000 lanes, 224 MB of outputs: peak RSS 1.4 GB
-    instead of 2.4 GB)."""
+    their concatenation and its reordering."""
     devices = tuple(jax.local_devices())
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((lane_inputs, shared)))
     if traced:
@@ -412,8 +404,8 @@ def _ensemble_outputs(chunk_fn, lane_inputs, shared, lanes: int, size: int, devi
         group = starts[first : first + len(devices)]
         # A last group short of ensembles repeats its last one on the idle devices: the
         # group's program is then the one already compiled for every device, where fewer
-        # devices would compile another (seconds, against one ensemble's run on a core that
-        # would otherwise wait).
+        # devices would compile another, which costs more than one ensemble's run on a core
+        # that would otherwise wait.
         padded = group + group[-1:] * (len(devices) - len(group))
         index = np.concatenate(
             [np.minimum(np.arange(a, a + size), min(a + size, lanes) - 1) for a in padded]

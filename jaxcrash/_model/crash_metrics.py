@@ -34,7 +34,7 @@ acceleration are the vehicle pulse that OLC and ASI are defined on. The **occupa
 
 Undefined is not failed: a lane whose solve succeeded (status 0) keeps NaN in `time_to_stop_s`
 and `olc_ms2` where they are undefined, with the reasons in `UNDEFINED_REASONS`; strict JSON
-outputs write them as `null` (`jaxcrash._jsonout`), and the CLI's table says "undefined" with
+outputs write them as `null` (`jaxcrash._output.formats`), and the CLI's table says "undefined" with
 the reason.
 """
 
@@ -46,7 +46,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-G = 9.80665  # standard gravity [m/s^2]
+from jaxcrash._units import G
+
 BODY, OCCUPANT = 2, 3  # indices of M3 and M4
 OLC_FREE_FLIGHT_M = 0.065
 OLC_RESTRAINT_M = 0.235

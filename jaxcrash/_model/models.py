@@ -30,7 +30,8 @@ def state_rows(y) -> tuple[jax.Array, ...]:
     `y[i]` would be transposed into a padding of the whole (state, lanes) array, a cost that
     grows with the square of the state size. A state already given as a tuple of its entries
     is returned as it is: a Jacobian-vector product along a few entries (the solver's
-    Jacobian, `jaxcrash._engine.imex.lane_jacobian`) then differentiates only what depends on them."""
+    Jacobian, `jaxcrash._engine.imex.lane_jacobian`) then differentiates only what depends on
+    them."""
     return tuple(y) if isinstance(y, tuple) else jnp.unstack(y)
 
 

@@ -2,8 +2,9 @@
 
 The observables tracked along the solve are, in this order: x1..x4 [m], deceleration of M1..M4
 [m/s^2], +F and -F of every stage of the model [N] (so that the peak of |F| is the larger of the
-two), and, for the proposed model, the paper's MR energy [J]. `jaxcrash._engine.tracking` locates their
-maxima inside the solver steps (into a `TrackedMaxima`); this module names and packages them.
+two), and, for the proposed model, the paper's MR energy [J]. `jaxcrash._engine.tracking`
+locates their maxima inside the solver steps (into a `TrackedMaxima`); this module names and
+packages them.
 """
 
 from __future__ import annotations

@@ -1,50 +1,13 @@
-"""The configuration of `jaxcrash calibrate` (`jaxcrash.studies.calibrate.run`): its TOML file, validated
-before any simulation, and the measured histories it names.
+"""The configuration of `jaxcrash calibrate`: its TOML file, checked before any simulation
+(every problem is one `ConfigError` naming the key), and the measured histories it names.
 
-Config (TOML; every problem is one `ConfigError` naming the key, before any simulation):
-
-```toml
-model = "proposed"            # "base" | "proposed" (default)
-# t_end = 0.3                 # optional: simulated duration for the peak targets [s],
-#                             #   0.05 s <= t_end < 3.6 s
-# preenergised = false        # optional: MR coil at the applied voltage from t = 0
-[fit."vehicle.M2"]            # one table per fitted parameter, by its group.name
-low = 100.0                   # bounds, in the parameter's SI unit; low < high
-high = 400.0
-initial = 220.0               # optional: the start (default the model's value), strictly inside
-log = true                    # optional: fit ln(value) (default; needs low > 0)
-[params]                      # optional: fixed overrides, "group.name" = value (SI)
-"absorber.k3" = 60000.0
-[[targets]]                   # a peak target (repeatable)
-speed_kmh = 56                # impact speed [km/h], > 0
-voltage = 2.5                 # applied MR voltage [V] (proposed model; default 0)
-metric = "displacement_m_M1"  # a peak metric of `jaxcrash sensitivity` (not a crash metric)
-value = 0.61                  # the measured value, in the metric's SI unit
-sigma = 0.005                 # optional: its standard deviation (same unit)
-[[histories]]                 # a time-history target (repeatable)
-speed_kmh = 56
-voltage = 2.5
-csv = "pulse.csv"             # relative to the config file: a t_s column [s] and columns
-columns = ["a3_ms2"]          #   named as `Trajectory.columns()`: x1_m, v3_ms, a4_ms2, ...
-sigma = 5.0                   # optional: one std for every column, or a list, one per column
-[optimizer]                   # optional
-method = "lbfgs"              # "lbfgs" (default) | "adam"
-max_steps = 100               # default 100
-# gtol = 1e-8                 # stop when max |d loss / d z| < gtol
-# ftol = 1e-12                # L-BFGS: stop when the loss changes by < ftol (relative)
-# learning_rate = 0.05        # Adam's step size
-# gradient = "forward"        # "forward" (default) | "reverse": how d loss / d z is computed
-[solver]                      # optional: the solver's tolerances (default 1e-6, 1e-8)
-rtol = 1e-6
-atol = 1e-8
-```
+Schema: docs/calibrate.md
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
-import math
 from pathlib import Path
 
 import equinox as eqx
@@ -53,12 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcrash._bounds import MAX_POINTS, MAX_POINTS_WHY, check_count
-from jaxcrash._model.crash_metrics import CRASH_METRIC_NAMES
-from jaxcrash.studies.fitting import Bounded
 from jaxcrash._engine.inputs import MAX_SPEED_KMH
-from jaxcrash.studies.montecarlo.config import ConfigError, config_t_end, load_toml
-from jaxcrash.studies.sensitivity.run import metric_names
 from jaxcrash._engine.solve import SolverSettings
+from jaxcrash._model.crash_metrics import CRASH_METRIC_NAMES
+from jaxcrash._toml import ConfigError, load_toml, number, table
+from jaxcrash.studies.fitting import Bounded
+from jaxcrash.studies.metrics import config_t_end, metric_names
 
 RELATIVE_SIGMA = 0.01  # default weighting: 1 % of |value| (targets) or of the RMS (histories)
 
@@ -86,42 +49,11 @@ PER_MASS_METRICS = (
 )
 
 
-# ---- config --------------------------------------------------------------------------------
-
-
-def _number(key: str, value, *, positive: bool = False, non_negative: bool = False) -> float:
-    """A finite number (TOML int or float, not a boolean), or one `ConfigError` line."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{key} {value!r} is invalid: must be a finite number")
-    if positive and not value > 0:
-        raise ConfigError(f"{key} {value!r} is invalid: must be > 0")
-    if non_negative and not value >= 0:
-        raise ConfigError(f"{key} {value!r} is invalid: must be >= 0")
-    return float(value)
-
-
-def _table(key: str, value, allowed) -> dict:
-    if not isinstance(value, dict):
-        raise ConfigError(f"{key} must be a table with keys {', '.join(allowed)}")
-    unknown = sorted(set(value) - set(allowed))
-    if unknown:
-        raise ConfigError(f"{key}: unknown key(s) {unknown}: allowed are {', '.join(allowed)}")
-    return value
-
-
 def peak_metric_names(model) -> list[str]:
     """The metrics a peak target may name: those of `jaxcrash sensitivity` except the
     crash-engineering metrics (the peak targets share one batched peak solve; a crash metric
     needs a history solve: give the history itself as a target instead)."""
     return [m for m in metric_names(model) if m not in CRASH_METRIC_NAMES]
-
-
-def metric_unit(name: str) -> str:
-    """The SI unit of a peak metric, from its name."""
-    for suffix, unit in (("time_s", "s"), ("_ms2", "m/s^2"), ("force_N", "N"), ("_J", "J")):
-        if suffix in name:
-            return unit
-    return "m" if name.startswith("displacement_m") else "-"
 
 
 def history_columns(model) -> dict[str, str]:
@@ -185,7 +117,7 @@ class HistoryTarget:
 
 
 class CalibrationConfig:
-    """A validated calibration config (schema in the module doc). `model` is the model with
+    """A validated calibration config (schema: docs/calibrate.md). `model` is the model with
     the fixed `[params]` applied; `fit` the fitted parameters in config order."""
 
     def __init__(self, raw: dict, source: str = "config", base_dir=None):
@@ -222,14 +154,15 @@ class CalibrationConfig:
                 "many target values as parameters"
             )
         self._optimizer(raw.get("optimizer", {}))
-        solver = _table("solver", raw.get("solver", {}), SOLVER_KEYS)
+        solver = table("solver", raw.get("solver", {}), SOLVER_KEYS)
         self.settings = SolverSettings(
-            rtol=_number("solver.rtol", solver.get("rtol", 1e-6), positive=True),
-            atol=_number("solver.atol", solver.get("atol", 1e-8), positive=True),
+            rtol=number("solver.rtol", solver.get("rtol", 1e-6), minimum=0, strict=True),
+            atol=number("solver.atol", solver.get("atol", 1e-8), minimum=0, strict=True),
         )
 
     @classmethod
     def from_file(cls, path) -> CalibrationConfig:
+        """The config of a TOML file (relative CSV paths are relative to its folder)."""
         path = Path(path)
         return cls(load_toml(path), source=str(path), base_dir=path.parent)
 
@@ -253,7 +186,7 @@ class CalibrationConfig:
                     f'params."{name}" is not a parameter of the {self.model_name} model: '
                     f"valid are {', '.join(valid)}"
                 )
-            changes[name] = _number(f'params."{name}"', value)
+            changes[name] = number(f'params."{name}"', value)
         try:
             return model.with_params(changes) if changes else model
         except ValueError as error:
@@ -279,11 +212,11 @@ class CalibrationConfig:
                 )
             if name in fixed:
                 raise ConfigError(f"{key}: {name} is also fixed in [params]: keep one of them")
-            spec = _table(key, spec, FIT_KEYS)
+            spec = table(key, spec, FIT_KEYS)
             for needed in ("low", "high"):
                 if needed not in spec:
                     raise ConfigError(f"{key}.{needed} is missing: give the bounds low < high")
-            low, high = _number(f"{key}.low", spec["low"]), _number(f"{key}.high", spec["high"])
+            low, high = number(f"{key}.low", spec["low"]), number(f"{key}.high", spec["high"])
             if not low < high:
                 raise ConfigError(f"{key}: low {low:g} must be below high {high:g}")
             log = spec.get("log", True)
@@ -294,7 +227,7 @@ class CalibrationConfig:
                     f"{key}.low {low:g} is invalid in log space: need low > 0 (or log = false)"
                 )
             if "initial" in spec:
-                initial = _number(f"{key}.initial", spec["initial"])
+                initial = number(f"{key}.initial", spec["initial"])
                 what = "initial"
             else:
                 initial = float(values[name])
@@ -309,13 +242,13 @@ class CalibrationConfig:
     def _scenario(self, key: str, spec: dict) -> tuple[float, float]:
         if "speed_kmh" not in spec:
             raise ConfigError(f"{key}.speed_kmh is missing: give the impact speed in km/h")
-        speed = _number(f"{key}.speed_kmh", spec["speed_kmh"], positive=True)
+        speed = number(f"{key}.speed_kmh", spec["speed_kmh"], minimum=0, strict=True)
         if speed > MAX_SPEED_KMH:
             raise ConfigError(
                 f"{key}.speed_kmh {speed:g} is invalid: allowed are speeds up to "
                 f"{MAX_SPEED_KMH:g} km/h (the model's validity limit)"
             )
-        voltage = _number(f"{key}.voltage", spec.get("voltage", 0.0))
+        voltage = number(f"{key}.voltage", spec.get("voltage", 0.0))
         window = self.model.voltage_range
         if window is None and voltage != 0.0:
             raise ConfigError(
@@ -336,7 +269,7 @@ class CalibrationConfig:
         out = []
         for i, spec in enumerate(targets):
             key = f"targets[{i}]"
-            spec = _table(key, spec, TARGET_KEYS)
+            spec = table(key, spec, TARGET_KEYS)
             speed, voltage = self._scenario(key, spec)
             metric = spec.get("metric")
             if metric in CRASH_METRIC_NAMES:
@@ -352,9 +285,10 @@ class CalibrationConfig:
                 )
             if "value" not in spec:
                 raise ConfigError(f"{key}.value is missing: give the measured {metric}")
-            value = _number(f"{key}.value", spec["value"])
+            value = number(f"{key}.value", spec["value"])
             if "sigma" in spec:
-                sigma, given = _number(f"{key}.sigma", spec["sigma"], positive=True), True
+                sigma = number(f"{key}.sigma", spec["sigma"], minimum=0, strict=True)
+                given = True
             else:
                 sigma, given = RELATIVE_SIGMA * abs(value), False
                 if sigma == 0:
@@ -371,7 +305,7 @@ class CalibrationConfig:
         out = []
         for i, spec in enumerate(histories):
             key = f"histories[{i}]"
-            spec = _table(key, spec, HISTORY_KEYS)
+            spec = table(key, spec, HISTORY_KEYS)
             speed, voltage = self._scenario(key, spec)
             columns = spec.get("columns")
             if (
@@ -422,13 +356,15 @@ class CalibrationConfig:
                     f"{key}.sigma has {len(sigma)} values for {len(columns)} columns: give one "
                     "number, or one per column"
                 )
-            values = [_number(f"{key}.sigma[{j}]", s, positive=True) for j, s in enumerate(sigma)]
+            values = [
+                number(f"{key}.sigma[{j}]", s, minimum=0, strict=True) for j, s in enumerate(sigma)
+            ]
         else:
-            values = [_number(f"{key}.sigma", sigma, positive=True)] * len(columns)
+            values = [number(f"{key}.sigma", sigma, minimum=0, strict=True)] * len(columns)
         return np.asarray(values, dtype=float), True
 
     def _optimizer(self, spec) -> None:
-        spec = _table("optimizer", spec, OPTIMIZER_KEYS)
+        spec = table("optimizer", spec, OPTIMIZER_KEYS)
         self.method = spec.get("method", "lbfgs")
         if self.method not in ("lbfgs", "adam"):
             raise ConfigError(f"optimizer.method {self.method!r} is invalid: 'lbfgs' or 'adam'")
@@ -436,10 +372,10 @@ class CalibrationConfig:
             "optimizer.max_steps", spec.get("max_steps", 100), 10_000, "optimiser steps", 1,
             ConfigError,
         )
-        self.gtol = _number("optimizer.gtol", spec.get("gtol", 1e-8), positive=True)
-        self.ftol = _number("optimizer.ftol", spec.get("ftol", 1e-12), non_negative=True)
-        self.learning_rate = _number(
-            "optimizer.learning_rate", spec.get("learning_rate", 0.05), positive=True
+        self.gtol = number("optimizer.gtol", spec.get("gtol", 1e-8), minimum=0, strict=True)
+        self.ftol = number("optimizer.ftol", spec.get("ftol", 1e-12), minimum=0)
+        self.learning_rate = number(
+            "optimizer.learning_rate", spec.get("learning_rate", 0.05), minimum=0, strict=True
         )
         self.gradient = spec.get("gradient", "forward")
         if self.gradient not in ("forward", "reverse"):

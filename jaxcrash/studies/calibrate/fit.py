@@ -1,4 +1,5 @@
-"""The fit of `jaxcrash calibrate` (`jaxcrash.studies.calibrate.run`).
+"""The fitting step of `jaxcrash calibrate`: the residuals of a `CalibrationConfig`, their
+minimisation and the uncertainty of the fitted values (`fit` returns a `CalibrationResult`).
 
 The fit minimises loss = 0.5 * sum(r_i^2) over the residuals r_i = (model_i - target_i) /
 sigma_i of every target value (peak targets and every sample of every history column) with
@@ -40,12 +41,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcrash._engine.api import peaks, simulate
-from jaxcrash.studies.calibrate.config import PER_MASS_METRICS, CalibrationConfig, metric_unit
-from jaxcrash.studies.fitting import minimise
+from jaxcrash._engine.api import SimulationError, peaks, simulate
 from jaxcrash._engine.solve import SolverSettings
+from jaxcrash._units import KMH
+from jaxcrash.studies.calibrate.config import PER_MASS_METRICS, CalibrationConfig
+from jaxcrash.studies.fitting import minimise
+from jaxcrash.studies.metrics import metric_unit
 
-KMH = 1.0 / 3.6  # m/s per km/h
 ILL_CONDITIONED = 1e10  # condition number of J^T J (relative units) that triggers a warning
 AT_BOUND = 1e-3  # a fitted value within this fraction of its (log) range of a bound: warned
 COST_REPEATS = 5  # fewest timed evaluations of the loss and of loss + gradient (best of)
@@ -568,8 +570,6 @@ def fit(config: CalibrationConfig, *, cost: bool = True, progress=None) -> Calib
     gradient evaluation (compiles the loss alone once more). `progress(message)` is told what
     happens. Raises `jaxcrash.SimulationError` if the model cannot be evaluated at the start or
     the loss becomes non-finite."""
-    from jaxcrash._engine.api import SimulationError
-
     say = progress or (lambda message: None)
     start = time.perf_counter()
     problem = Problem(config)

@@ -1,31 +1,22 @@
-"""Monte Carlo configuration: the TOML schema, its validation and the input distributions.
+"""Monte Carlo configuration: a TOML config checked into `MonteCarloConfig`, whose inputs
+are `Distribution`s. Every problem is reported before any work, as one `ConfigError` naming
+the key.
 
-Schema (README, "Monte Carlo"): top-level `model` ("base" | "proposed"), `samples` (>= 1 and
-at most what 8 GiB holds at `MonteCarloConfig.bytes_per_sample`: 13,765,920 for the
-proposed model with two varying inputs),
-`seed` (integer), `sampler` ("random" | "lhs" | "sobol"), optional `t_end` [s] (0.05 s <=
-t_end < 3.6 s) and `preenergised`; tables `[speed_kmh]`, `[voltage]` and
-`[params."group.name"]`, each a distribution; `[thresholds]`: {metric name: limit} for
-exceedance probabilities (names of the result columns, `result_metrics`). Every problem is
-reported before any work, as one `ConfigError` naming the key.
-
-Distributions (`dist = ...`): `fixed` (value), `uniform` (low < high), `normal` (mean, std > 0),
-`truncnormal` (mean, std > 0, low < high: the normal restricted to [low, high]), `lognormal`
-(median > 0, sigma > 0: ln X is normal with mean ln(median) and std sigma).
+Schema: docs/montecarlo.md
 """
 
 from __future__ import annotations
 
 import math
-import sys
 
 import numpy as np
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from jaxcrash._toml import ConfigError, load_toml, number
+from jaxcrash.studies.metrics import config_t_end
 
+# lanes that share one solve in every Monte Carlo run (run.json records it): fixed, so that a
+# sample's result does not depend on the chunk size, the devices or the processes
+ENSEMBLE = 512
 SAMPLERS = ("random", "lhs", "sobol")
 MAX_SEED = 2**63 - 1
 TOP_LEVEL = {
@@ -49,34 +40,6 @@ DISTRIBUTIONS = {
 }
 
 
-class ConfigError(ValueError):
-    """An invalid configuration (the message names the key)."""
-
-
-def load_toml(path) -> dict:
-    """The TOML file's contents (every config command reads its file here). A file that is
-    missing, a folder, unreadable, not UTF-8 text or not valid TOML is one `ConfigError` line
-    naming the file."""
-    name = repr(str(path))
-    try:
-        with open(path, "rb") as handle:
-            return tomllib.load(handle)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {name} does not exist") from None
-    except IsADirectoryError:
-        raise ConfigError(f"config file {name} is a folder: give a TOML file") from None
-    except PermissionError:
-        raise ConfigError(f"config file {name} cannot be read: permission denied") from None
-    except UnicodeDecodeError as error:
-        raise ConfigError(
-            f"config file {name} is not a TOML text file (not UTF-8 at byte {error.start})"
-        ) from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"config file {name} is not valid TOML: {error}") from None
-    except OSError as error:
-        raise ConfigError(f"config file {name} cannot be read: {error.strerror}") from None
-
-
 class Distribution:
     """One input's distribution; `ppf` maps uniform variates in (0, 1) to its values."""
 
@@ -98,12 +61,7 @@ class Distribution:
         missing = [k for k in needed if k not in spec]
         if missing:
             raise ConfigError(f"{key}: dist = {kind!r} needs {', '.join(missing)}")
-        values = {}
-        for k in needed:
-            v = spec[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ConfigError(f"{key}.{k} {v!r} is invalid: must be a finite number")
-            values[k] = float(v)
+        values = {k: number(f"{key}.{k}", spec[k]) for k in needed}
         if "low" in values and not values["low"] < values["high"]:
             raise ConfigError(f"{key}: low {values['low']:g} must be below high {values['high']:g}")
         for k in ("std", "sigma", "median"):
@@ -270,21 +228,9 @@ class MonteCarloConfig:
         return [k for k, d in self.inputs.items() if not d.is_fixed]
 
 
-def config_t_end(value) -> float:
-    """A config's `t_end` [s]: within the crash metrics' range (0.05 s <= t_end < 3.6 s on
-    their 601 points, `jaxcrash._model.crash_metrics.t_end_range`); else one `ConfigError`."""
-    from jaxcrash._engine.api import CRASH_METRICS_POINTS
-    from jaxcrash._model.crash_metrics import check_metrics_t_end
-
-    try:
-        return check_metrics_t_end(value, CRASH_METRICS_POINTS)
-    except ValueError as error:
-        raise ConfigError(str(error)) from None
-
-
 def result_metrics(model) -> list[str]:
     """The result columns of a Monte Carlo run of `model` (every `[thresholds]` name)."""
-    from jaxcrash.studies.sensitivity.run import metric_names
+    from jaxcrash.studies.metrics import metric_names
 
     names = metric_names(model)
     at = names.index("max_crush_m") if "max_crush_m" in names else len(names)

@@ -1,4 +1,4 @@
-"""Monte Carlo runs: sampling, chunked and resumable execution, outputs.
+"""Monte Carlo runs: sampling, chunked and resumable execution, the merge of the chunks.
 
 - **Sampling** (`draw_samples`): uniform variates for the varying inputs from JAX's PRNG
   (`random`), or scipy's Latin hypercube (`lhs`) or scrambled Sobol sequence (`sobol`), mapped
@@ -17,11 +17,8 @@
   stopped with identical final results. A folder holding another run is refused (`OutputError`,
   exit code 2) unless `resume` or `overwrite`; `.lock` (`_output.OutputLock`) keeps a second
   run out while one runs. Every check happens before anything is written or deleted.
-- **Outputs**, once every chunk is there, each atomically: `samples.parquet` (inputs and every
-  flattened metric), PNG plots, and last `summary.json` (counts; per metric n, mean, std and
-  quantiles over the status-0 lanes with a finite value; exceedance probabilities over the
-  status-0 lanes with a value, their denominator n, with Wilson 95 % intervals on n; wall
-  time, throughput, versions, devices).
+- **Outputs**, once every chunk is there: `jaxcrash.studies.montecarlo.report` writes
+  `samples.parquet`, the plots and last `summary.json`.
 - **Several processes** (`jax.distributed`): process 0 checks and locks the folder and writes
   `run.json` before a first barrier; process p of P computes the chunks k with k mod P = p
   into the shared output folder; after a second barrier, process 0 merges.
@@ -37,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcrash.studies.montecarlo.config import ConfigError, MonteCarloConfig
 from jaxcrash._output import (
     LOCK_NAME,
     IncompleteRunError,
@@ -48,12 +44,17 @@ from jaxcrash._output import (
     check_out_folder,
     is_temporary,
     remove_if_empty,
+    versions,
 )
+from jaxcrash._toml import ConfigError
+from jaxcrash._units import KMH
+from jaxcrash.studies.montecarlo.config import ENSEMBLE, MonteCarloConfig
+from jaxcrash.studies.montecarlo.report import PLOTS, summarise, write_results
 
-ENSEMBLE = 512  # lanes that share one solve in a Monte Carlo run, fixed for reproducibility
-DEFAULT_CHUNK = 8 * ENSEMBLE  # 4,096 samples per chunk file
-KMH = 1.0 / 3.6
-QUANTILES = (0.01, 0.05, 0.50, 0.95, 0.99)
+DEFAULT_CHUNK = 8 * ENSEMBLE  # samples per chunk file unless --chunk-size says otherwise
+RESULTS = ("summary.json", "samples.parquet", *PLOTS)  # a finished run's outputs
+# the packages whose versions run.json records (a resumed run must match every one)
+RECORDED_PACKAGES = ("jaxcrash", "jax", "jaxlib", "diffrax", "equinox")
 
 
 # ---- sampling ----------------------------------------------------------------------------------
@@ -258,25 +259,6 @@ class Progress:
                 self.next_log += 0.1
 
 
-PLOTS = ("occupant_deceleration.png", "crush.png", "deceleration_vs_speed.png")
-RESULTS = ("summary.json", "samples.parquet", *PLOTS)  # a finished run's outputs
-
-
-def _versions() -> dict:
-    """Versions of the packages that change results (recorded in run.json)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    from jaxcrash import __version__
-
-    found = {"jaxcrash": __version__}
-    for package in ("jax", "jaxlib", "diffrax", "equinox"):
-        try:
-            found[package] = version(package)
-        except PackageNotFoundError:
-            found[package] = None
-    return found
-
-
 def run_record(config: MonteCarloConfig, size: int) -> dict:
     """What `DIR/run.json` records about a run: its chunks belong to exactly this (config
     digest, chunk size, ensemble, sample count and versions of the packages that change
@@ -286,7 +268,7 @@ def run_record(config: MonteCarloConfig, size: int) -> dict:
         "chunk_size": size,
         "ensemble": ENSEMBLE,
         "samples": config.samples,
-        "versions": _versions(),
+        "versions": {p: v for p, v in versions().items() if p in RECORDED_PACKAGES},
     }
 
 
@@ -305,15 +287,15 @@ def run(
     """Run the Monte Carlo study into folder `out`; returns the summary (None on processes > 0).
 
     The config (threshold names included, by `MonteCarloConfig`) and its samples are checked
-    before anything is written (`ConfigError`). `out` must be new or empty of Monte Carlo outputs, unless `resume`
-    (continue the run recorded in `out/run.json`: config digest, chunk size, sample count and
-    package versions must match, else `OutputError`) or `overwrite` (remove that run's outputs
-    first). Process 0 holds `out/.lock` for the whole run (`OutputError` where another live
-    process holds it; a stale one is taken over). A chunk file counts as done only when it is
-    readable and holds exactly its samples (ids and inputs); any other is recomputed, with a
-    line on `stream` (default stderr). `samples.parquet`, the plots and `summary.json` (last)
-    are written atomically at the end, once every chunk is there (`IncompleteRunError` where
-    one is missing or damaged).
+    before anything is written (`ConfigError`). `out` must be new or empty of Monte Carlo
+    outputs, unless `resume` (continue the run recorded in `out/run.json`: config digest, chunk
+    size, sample count and package versions must match, else `OutputError`) or `overwrite`
+    (remove that run's outputs first). Process 0 holds `out/.lock` for the whole run
+    (`OutputError` where another live process holds it; a stale one is taken over). A chunk
+    file counts as done only when it is readable and holds exactly its samples (ids and
+    inputs); any other is recomputed, with a line on `stream` (default stderr).
+    `samples.parquet`, the plots and `summary.json` (last) are written atomically at the end,
+    once every chunk is there (`IncompleteRunError` where one is missing or damaged).
 
     With several processes, each computes the chunks k with k mod num_processes ==
     process_id; `barrier()` (every process) is called twice: once process 0 has set the folder
@@ -322,8 +304,6 @@ def run(
     merges.
     """
     import jax
-
-    from jaxcrash.studies.montecarlo.report import plot_results
 
     if resume and overwrite:
         raise OutputError("--resume and --overwrite exclude each other: give one of them")
@@ -375,9 +355,7 @@ def run(
         summary = summarise(
             config, table, wall, computed, size, num_processes, [str(d) for d in jax.devices()]
         )
-        atomic_write_table(out / "samples.parquet", table)
-        plot_results(table, out)
-        atomic_write_json(out / "summary.json", summary)  # last: the run is finished
+        write_results(out, table, summary)
         return summary
     finally:
         if lock is not None:
@@ -503,106 +481,3 @@ def _merge(out: Path, n_chunks: int, config: MonteCarloConfig, samples: dict, si
         f"{len(bad)} chunk(s) in {out / 'chunks'} missing or damaged (first: {bad[0]}): "
         "run again with --resume"
     )
-
-# ---- summary -----------------------------------------------------------------------------------
-
-
-def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion k / n."""
-    if n == 0:
-        return (None, None)  # no finished sample: undefined (null in summary.json)
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    lo = 0.0 if k == 0 else max(0.0, centre - half)  # exact at the ends, not rounded
-    hi = 1.0 if k == n else min(1.0, centre + half)
-    return (lo, hi)
-
-
-def _statistics(values: np.ndarray) -> dict:
-    """n, mean, std and quantiles of the finite `values` (the others are left out; with none,
-    the statistics are None: null in summary.json)."""
-    values = values[np.isfinite(values)]
-    n = int(values.size)
-    stats = {"n": n, "mean": float(np.mean(values)) if n else None}
-    stats["std"] = float(np.std(values, ddof=1)) if n > 1 else None
-    q = np.quantile(values, QUANTILES) if n else [None] * len(QUANTILES)
-    for p, v in zip(QUANTILES, q):
-        stats[f"q{round(100 * p):02d}"] = None if v is None else float(v)
-    return stats
-
-
-def exceedance_probability(values: np.ndarray, limit: float) -> dict:
-    """P(value > limit) over the lanes that have a value (NaN lanes are left out; +inf
-    exceeds): {"threshold", "n" (the denominator), "exceeded", "probability", "ci95"
-    (Wilson interval on n)}."""
-    values = values[~np.isnan(values)]
-    n, k = int(values.size), int(np.sum(values > limit))
-    lo, hi = wilson_interval(k, n)
-    return {
-        "threshold": limit,
-        "n": n,
-        "exceeded": k,
-        "probability": k / n if n else None,
-        "ci95": [lo, hi],
-    }
-
-
-def summarise(config, table, wall_s, computed, chunk, processes, devices) -> dict:
-    """The run's summary (summary.json). Statistics of every metric are over the lanes with
-    status 0 and a finite value of that metric, `n` of them (`undefined`: status-0 lanes
-    without one, e.g. an OLC that does not exist); exceedance probabilities are over the
-    status-0 lanes that have a value, their denominator `n` stated, with Wilson 95 %
-    intervals on that `n`."""
-    import diffrax
-    import jax
-
-    from jaxcrash import __version__
-
-    status = table.column("status").to_numpy()
-    ok = status == 0
-    metrics = {}
-    skip = {"sample", "status", *config.inputs}
-    for name in table.column_names:
-        if name in skip:
-            continue
-        values = table.column(name).to_numpy()[ok].astype(np.float64)
-        stats = _statistics(values)
-        stats["undefined"] = int(values.size) - stats["n"]
-        metrics[name] = stats
-    exceedance = {}
-    for name, limit in config.thresholds.items():
-        if name not in table.column_names:
-            raise ConfigError(
-                f"thresholds.{name}: no such metric; metrics are "
-                f"{', '.join(n for n in table.column_names if n not in skip)}"
-            )
-        values = table.column(name).to_numpy()[ok].astype(np.float64)
-        exceedance[name] = exceedance_probability(values, limit)
-    return {
-        "samples": config.samples,
-        "done": int(np.sum(ok)),
-        "failed": int(np.sum(~ok)),
-        "failed_by_status": {
-            str(int(s)): int(np.sum(status == s)) for s in np.unique(status) if s != 0
-        },
-        "model": config.model,
-        "sampler": config.sampler,
-        "seed": config.seed,
-        "inputs": {k: d.describe() for k, d in config.inputs.items()},
-        "metrics": metrics,
-        "exceedance": exceedance,
-        "wall_time_s": wall_s,
-        "computed_this_run": computed,
-        "throughput_samples_per_s": computed / wall_s if wall_s > 0 else None,
-        "chunk_size": chunk,
-        "ensemble": ENSEMBLE,
-        "processes": processes,
-        "devices": devices,
-        "versions": {
-            "jaxcrash": __version__,
-            "jax": jax.__version__,
-            "diffrax": diffrax.__version__,
-            "numpy": np.__version__,
-        },
-    }

@@ -1,8 +1,8 @@
-"""The paper's Figs. 11-19 redrawn from simulated time histories (matplotlib, PNG).
+"""The paper's Figs. 11-19 redrawn from simulated time histories (matplotlib, PNG); nothing
+is simulated here.
 
-`histories` holds three batched `Trajectory`s: `base` (base model at the paper's speeds),
-`speeds` (proposed model at 2.5 V, same speeds) and `voltages` (proposed model at 35 km/h,
-every voltage), with the speeds [km/h] and voltages [V] they were run at.
+Each `figNN(histories, path)` draws one figure from a `PaperHistories` and writes it to `path`;
+`FIGURES` maps the paper's figure numbers to them.
 """
 
 from __future__ import annotations
@@ -11,30 +11,25 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcrash._output import atomic_savefig
-
-G = 9.80665
+from jaxcrash._plotting import figure, save_figure
 
 
 class PaperHistories:
+    """Three batched `Trajectory`s: `base` (base model at the paper's speeds), `speeds`
+    (proposed model at 2.5 V, same speeds) and `voltages` (proposed model at
+    `voltage_speed_kmh`, every voltage), with the speeds [km/h] and voltages [V] they were run
+    at."""
+
     def __init__(self, base, speeds, voltages, speeds_kmh, voltage_values, voltage_speed_kmh):
         self.base, self.speeds, self.voltages = base, speeds, voltages
         self.speeds_kmh, self.voltage_values = tuple(speeds_kmh), tuple(voltage_values)
         self.voltage_speed_kmh = voltage_speed_kmh
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _colours(n):
-    plt = _pyplot()
-    return [plt.get_cmap("viridis")(x) for x in np.linspace(0.0, 0.85, n)]
+    from matplotlib import colormaps
+
+    return [colormaps["viridis"](x) for x in np.linspace(0.0, 0.85, n)]
 
 
 def _a(x):
@@ -53,16 +48,13 @@ def mr_energy_paper_history(traj) -> np.ndarray:
 
 def _save(fig, path: Path, title: str):
     fig.suptitle(title)
-    fig.tight_layout()
-    atomic_savefig(fig, path, dpi=110)
-    _pyplot().close(fig)
+    save_figure(fig, path)
 
 
 def fig11(h: PaperHistories, path: Path):
     """MRA inputs: its displacement (that of M2) after impact for every speed at 2.5 V, and
     the applied and filtered coil voltage at 35 km/h."""
-    plt = _pyplot()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax1, ax2) = figure(1, 2, figsize=(11, 4.2))
     for k, (s, c) in enumerate(zip(h.speeds_kmh, _colours(len(h.speeds_kmh)))):
         ax1.plot(_a(h.speeds.t)[k], _a(h.speeds.x)[k, :, 1], color=c, label=f"{s:g} km/h")
     ax1.set(xlabel="time [s]", ylabel="MRA displacement x2 [m]", title="a) displacement of MRA")
@@ -84,8 +76,7 @@ def fig11(h: PaperHistories, path: Path):
 
 
 def _kinematics(h: PaperHistories, masses, path: Path, title: str):
-    plt = _pyplot()
-    fig, axes = plt.subplots(3, len(masses), figsize=(5.5 * len(masses), 10), squeeze=False)
+    fig, axes = figure(3, len(masses), figsize=(5.5 * len(masses), 10), squeeze=False)
     colours = _colours(len(h.speeds_kmh))
     rows = (
         ("x", "displacement [m]", 1.0),
@@ -129,8 +120,7 @@ def fig14(h, path):
 
 
 def _stage(h: PaperHistories, stage, mass, path: Path, title: str):
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = figure(1, 3, figsize=(15, 4.2))
     tr = h.speeds
     for k, (s, c) in enumerate(zip(h.speeds_kmh, _colours(len(h.speeds_kmh)))):
         f = _a(tr.force_N[stage])[k] / 1e3
@@ -171,8 +161,7 @@ def fig17(h, path):
 
 
 def _mra(tr, labels, path: Path, title: str):
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    fig, axes = figure(2, 2, figsize=(11, 8))
     energy = mr_energy_paper_history(tr)
     for k, (label, c) in enumerate(zip(labels, _colours(len(labels)))):
         t, f = _a(tr.t)[k], _a(tr.force_N["mr"])[k] / 1e3

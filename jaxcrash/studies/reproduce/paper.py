@@ -23,9 +23,9 @@ TABLE4_M = {
 }
 
 # Table 3 prints the front-structure stiffness k = 48,344.98 N/m; with its first digit read as
-# 7 instead of 4 the base and proposed models reproduce every value of Tables 4 and 6 to
-# 0.02 % and 0.16 % (found by fitting, experiments/calibrate_table4.py): most likely the value
-# the paper's simulations ran with, a misprint in Table 3.
+# 7 instead of 4 the base and proposed models reproduce Tables 4 and 6 closely (found by
+# fitting, experiments/calibrate_table4.py; the reproduction report gives the deviations): most
+# likely the value the paper's simulations ran with, a misprint in Table 3.
 TABLE3_K_AS_RUN = 78_344.98
 
 # Table 6: peak stage force [N] at 2.5 V, {stage: values at SPEEDS_KMH}

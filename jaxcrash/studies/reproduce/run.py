@@ -5,7 +5,9 @@ crash-engineering metrics.
 Every table value comes from one batched `jaxcrash.peaks` call per model over the paper's grid
 (speeds 35/45/65/85 km/h x voltages 0-2.5 V); the figures and the energy breakdown from
 `jaxcrash.simulate` on a 0.1 ms grid. Nothing is tuned to the paper: the equations and
-parameters are those printed (docs/model.md).
+parameters are those printed (docs/model.md). This module makes the solves (`Results`) and the
+comparisons with the paper's statements; `jaxcrash.studies.reproduce.report` writes the
+tables, figures and report from them.
 """
 
 from __future__ import annotations
@@ -16,15 +18,15 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from jaxcrash.studies.reproduce import paper
-from jaxcrash.studies.reproduce import tables
 from jaxcrash._engine.api import peaks, simulate
 from jaxcrash._model.crash_metrics import crash_metrics_from_histories, time_to_stop
-from jaxcrash.studies.reproduce.figures import FIGURES, PaperHistories
 from jaxcrash._model.models import BaseModel, ProposedModel
-from jaxcrash._output import atomic_write_text, check_out_folder, output_folder
+from jaxcrash._output import check_out_folder, output_folder
+from jaxcrash._units import KMH
+from jaxcrash.studies.reproduce import paper, tables
+from jaxcrash.studies.reproduce.figures import PaperHistories
+from jaxcrash.studies.reproduce.report import write_figures, write_report, write_tables
 
-KMH = 1.0 / 3.6
 HISTORY_POINTS = 3001  # 0.1 ms over 0.3 s
 T_END = 0.3
 
@@ -157,6 +159,7 @@ class Results:
     # ---- what the report needs -----------------------------------------------------------
 
     def table_rows(self) -> dict[int, list[dict]]:
+        """{table number: its rows (`jaxcrash.studies.reproduce.tables`)} of Tables 4-8."""
         return {n: build(self.grid) for n, build in tables.BUILDERS.items()}
 
     def energy_breakdown(self, which: str) -> list[tuple[str, np.ndarray, str]]:
@@ -214,8 +217,8 @@ def _reduction(base, proposed):
 def statement_comparisons(results: Results) -> list[dict]:
     """Each statement of the paper's text next to the simulator's value(s)."""
     r, n = results, len(results.speeds_kmh)
-    base = [tables._peaks_at(r.grid, "base", i)[0] for i in range(n)]
-    prop = [tables._peaks_at(r.grid, "proposed", i)[0] for i in range(n)]
+    base = [tables.peaks_at(r.grid, "base", i)[0] for i in range(n)]
+    prop = [tables.peaks_at(r.grid, "proposed", i)[0] for i in range(n)]
     at35 = [_lanes(r.grid.proposed, r.grid.lane(0, v)) for v in r.voltages]
     v4_stop = {  # the occupant's velocity first reaches zero
         name: np.asarray(time_to_stop(tr.t, tr.v[..., 3]))
@@ -272,50 +275,22 @@ def statement_comparisons(results: Results) -> list[dict]:
     return rows
 
 
-# ---- writing -------------------------------------------------------------------------------
-
-
-def write_tables(results: Results, out: Path) -> list[Path]:
-    folder = out / "tables"
-    folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    for number, rows in results.table_rows().items():
-        csv_path, md_path = folder / f"table{number}.csv", folder / f"table{number}.md"
-        tables.write_csv(rows, csv_path)
-        atomic_write_text(
-            md_path, tables.markdown(rows, f"Table {number}: {tables.TABLE_TITLES[number]}")
-        )
-        written += [csv_path, md_path]
-    return written
-
-
-def write_figures(results: Results, out: Path) -> list[Path]:
-    folder = out / "figures"
-    folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    for number, draw in FIGURES.items():
-        path = folder / f"fig{number}.png"
-        draw(results.histories, path)
-        written.append(path)
-    return written
-
-
 def reproduce(out, settings=None, progress=None) -> list[Path]:
     """Regenerate the paper's tables and figures and the deviation report under `out`;
     returns the files written. Each file is written atomically, report.md last; the folder is
     created only once the simulations are done (and removed again if writing fails before
     anything is in it). `OutputError` before any work where `out` is not a usable folder."""
-    from jaxcrash.studies.reproduce.report import write_report
-
     out = check_out_folder(out)
     say = progress or (lambda message: None)
     say("simulating the paper's scenarios")
     results = Results(settings=settings)
+    rows = results.table_rows()
+    comparisons = statement_comparisons(results)
     with output_folder(out):
         say("writing tables")
-        written = write_tables(results, out)
+        written = write_tables(rows, out)
         say("drawing figures")
-        written += write_figures(results, out)
+        written += write_figures(results.histories, out)
         say("writing the report")
-        written += write_report(results, out)
+        written += write_report(results, rows, comparisons, out)
     return written

@@ -10,14 +10,14 @@ is negative). The proposed model is taken at 2.5 V where the paper's table has o
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from jaxcrash._output import atomic_write_csv, markdown_table
 from jaxcrash.studies.reproduce import paper
-from jaxcrash._output import atomic_open
 
 COLUMNS = (
     "quantity",
@@ -49,6 +49,7 @@ class PaperGrid:
         self.speeds_kmh, self.voltages = tuple(speeds_kmh), tuple(voltages)
 
     def lane(self, i_speed: int, voltage: float) -> int:
+        """The lane of `proposed` at the i-th speed and `voltage` (one of `voltages`)."""
         return i_speed * len(self.voltages) + self.voltages.index(voltage)
 
 
@@ -70,13 +71,14 @@ def _row(quantity, model, speed, voltage, value, unit, paper_value=None) -> dict
 
 
 def table4(grid: PaperGrid) -> list[dict]:
+    """Peak displacements of M1-M3, base and proposed model, at every speed."""
     rows = []
     for mass in range(3):
         label = f"M{mass + 1}"
         for model in ("base", "proposed"):
             published = paper.TABLE4_M[(label, model)]
             for i, speed in enumerate(grid.speeds_kmh):
-                p, voltage = _peaks_at(grid, model, i)
+                p, voltage = peaks_at(grid, model, i)
                 value = p.displacement_m[mass]
                 rows.append(
                     _row(
@@ -100,16 +102,15 @@ def _published(values, grid, i_speed):
     return None
 
 
-def _peaks_at(grid, model, i_speed):
-    """(Peaks of one scenario, its voltage or None) for the single-voltage tables."""
+def peaks_at(grid: PaperGrid, model: str, i_speed: int):
+    """(the `Peaks` of one scenario, its voltage [V] or None) of the single-voltage tables:
+    `model` "base" or "proposed" (at `TABLE_VOLTAGE`) at the grid's i-th speed."""
     if model == "base":
         return _index(grid.base, i_speed), None
     return _index(grid.proposed, grid.lane(i_speed, TABLE_VOLTAGE)), TABLE_VOLTAGE
 
 
 def _index(peaks, lane):
-    import jax
-
     return jax.tree.map(lambda leaf: np.asarray(leaf)[lane], peaks)
 
 
@@ -146,7 +147,7 @@ def table5(grid: PaperGrid) -> list[dict]:
     for name, unit, get in quantities:
         for k, model in enumerate(("base", "proposed")):
             for i, speed in enumerate(grid.speeds_kmh):
-                p, voltage = _peaks_at(grid, model, i)
+                p, voltage = peaks_at(grid, model, i)
                 published = None
                 if name == "displacement_time_M4":
                     published = times[k]
@@ -155,8 +156,8 @@ def table5(grid: PaperGrid) -> list[dict]:
                 rows.append(_row(name, model, speed, voltage, get(p), unit, published))
     for name, _, get in quantities:
         for i, speed in enumerate(grid.speeds_kmh):
-            base = float(get(_peaks_at(grid, "base", i)[0]))
-            proposed = float(get(_peaks_at(grid, "proposed", i)[0]))
+            base = float(get(peaks_at(grid, "base", i)[0]))
+            proposed = float(get(peaks_at(grid, "proposed", i)[0]))
             reduction = 100.0 * (base - proposed) / base
             rows.append(
                 _row(
@@ -173,10 +174,11 @@ def table5(grid: PaperGrid) -> list[dict]:
 
 
 def table6(grid: PaperGrid) -> list[dict]:
+    """Peak force of every stage of one absorber system at every speed."""
     rows = []
     for stage, published in paper.TABLE6_N.items():
         for i, speed in enumerate(grid.speeds_kmh):
-            p, voltage = _peaks_at(grid, "proposed", i)
+            p, voltage = peaks_at(grid, "proposed", i)
             rows.append(
                 _row(
                     f"force_{stage}",
@@ -220,6 +222,7 @@ def _voltage_grid_rows(grid: PaperGrid, specs) -> list[dict]:
 
 
 def table7(grid: PaperGrid) -> list[dict]:
+    """Peak MR force and its time over speeds x voltages."""
     return _voltage_grid_rows(
         grid,
         (
@@ -235,6 +238,8 @@ def table7(grid: PaperGrid) -> list[dict]:
 
 
 def table8(grid: PaperGrid) -> list[dict]:
+    """MR energy (the paper's definition) and the net work on one absorber over speeds x
+    voltages."""
     return _voltage_grid_rows(
         grid,
         (
@@ -261,11 +266,9 @@ def _cell(value) -> str:
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
-    with atomic_open(path, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(COLUMNS)
-        for row in rows:
-            writer.writerow([_cell(row[c]) for c in COLUMNS])
+    """Write a table's rows as CSV (columns `COLUMNS`, floats to 10 significant digits, empty
+    cells empty), atomically."""
+    atomic_write_csv(path, COLUMNS, ([row[c] for c in COLUMNS] for row in rows), cell=_cell)
 
 
 def _pretty(value, digits=4) -> str:
@@ -277,18 +280,10 @@ def _pretty(value, digits=4) -> str:
 
 
 def markdown(rows: list[dict], title: str) -> str:
-    lines = [
-        f"# {title}",
-        "",
-        "| " + " | ".join(COLUMNS) + " |",
-        "|"
-        + "|".join("---" if c in ("quantity", "model", "unit") else "---:" for c in COLUMNS)
-        + "|",
+    """A table's rows as a Markdown document under the heading `title` (floats to 5
+    significant digits, deviations to 3)."""
+    cells = [
+        [_pretty(row[c], 3 if c == "deviation_pct" else 5) for c in COLUMNS] for row in rows
     ]
-    for row in rows:
-        cells = []
-        for c in COLUMNS:
-            digits = 3 if c == "deviation_pct" else 5
-            cells.append(_pretty(row[c], digits))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    numeric = [c for c in COLUMNS if c not in ("quantity", "model", "unit")]
+    return "\n".join([f"# {title}", "", *markdown_table(COLUMNS, cells, numeric)]) + "\n"

@@ -1,4 +1,5 @@
-"""Strict JSON for every file and printout the package writes.
+"""The text formats of every file and printout the package writes: strict JSON, CSV cells
+and Markdown tables.
 
 `strict(obj)` maps NaN and infinities (Python or NumPy floats, also inside lists, tuples and
 dicts) to `None`, NumPy scalars and arrays to plain Python values; `strict_dumps(obj, **kw)`
@@ -34,3 +35,24 @@ def strict_dumps(obj, **kwargs) -> str:
     """`json.dumps` of `strict(obj)` with `allow_nan=False` (keyword arguments as for
     `json.dumps`, e.g. `indent=2`)."""
     return json.dumps(strict(obj), allow_nan=False, **kwargs)
+
+
+def csv_cell(value) -> str:
+    """A CSV cell: floats to 10 significant digits (non-finite as `nan`, `inf`, `-inf`), the
+    empty string as itself, anything else as `str`."""
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return f"{value:.10g}" if math.isfinite(value) else str(value)
+    return str(value)
+
+
+def markdown_table(columns, rows, numeric=()) -> list[str]:
+    """The lines of a Markdown table: a header of `columns`, then one line per row of `rows`
+    (sequences of cells already formatted as text, in the columns' order). Columns named in
+    `numeric` are right-aligned."""
+    lines = [
+        "| " + " | ".join(columns) + " |",
+        "|" + "|".join("---:" if c in numeric else "---" for c in columns) + "|",
+    ]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return lines

@@ -1,7 +1,8 @@
 """Writing outputs safely: atomic files, output folders and a folder lock.
 
-- **Atomic files** (`atomic_write_text`, `atomic_write_bytes`, `atomic_write_table`,
-  `atomic_savefig`, `atomic_open`): each writes a temporary file in the target's own folder
+- **Atomic files** (`atomic_write_text`, `atomic_write_bytes`, `atomic_write_json`,
+  `atomic_write_table`, `atomic_write_csv`, `atomic_open`; figures through
+  `jaxcrash._plotting.save_figure`): each writes a temporary file in the target's own folder
   (`.NAME.tmp-PID-RANDOM`, so a reader never mistakes it for an output) and renames it over
   the target with `os.replace` only once it is complete; on an error the temporary file is
   removed and the target is left as it was. A reader sees the old file or the new one, never
@@ -93,9 +94,9 @@ def atomic_write_bytes(path, data: bytes) -> None:
 
 
 def atomic_write_json(path, document) -> None:
-    """Write `document` as strict JSON atomically (`jaxcrash._jsonout.strict_dumps`: NaN and
-    infinities as null, NumPy values as Python ones; indented)."""
-    from jaxcrash._jsonout import strict_dumps
+    """Write `document` as strict JSON atomically (`jaxcrash._output.formats.strict_dumps`:
+    NaN and infinities as null, NumPy values as Python ones; indented)."""
+    from jaxcrash._output.formats import strict_dumps
 
     atomic_write_text(path, strict_dumps(document, indent=2) + "\n")
 
@@ -111,12 +112,20 @@ def atomic_write_table(path, table) -> None:
         pq.write_table(table, tmp)
 
 
-def atomic_savefig(fig, path, **kwargs) -> None:
-    """`fig.savefig(path, **kwargs)` atomically (the format from `path`'s suffix unless given)."""
-    path = Path(path)
-    kwargs.setdefault("format", path.suffix.lstrip(".") or None)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, **kwargs)
+def atomic_write_csv(path, columns, rows, cell=None) -> None:
+    """Write a CSV file atomically: a header of `columns`, then one line per row of `rows`
+    (sequences in the columns' order), each value through `cell` (default
+    `jaxcrash._output.formats.csv_cell`)."""
+    import csv
+
+    from jaxcrash._output.formats import csv_cell
+
+    cell = cell or csv_cell
+    with atomic_open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(columns)
+        for row in rows:
+            writer.writerow([cell(value) for value in row])
 
 
 def check_out_folder(out, flag: str = "--out") -> Path:
