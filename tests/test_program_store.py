@@ -1,9 +1,12 @@
-"""The program store (`jaxcrash._engine.program_store`): an untraced one-device call is exported once,
-reused by later calls and processes with the same results, and nothing read back is trusted
-blindly: no pickle, a file of another call or a damaged one is refused and made again."""
+"""The program store (`jaxcrash._engine.program_store`): an untraced one-device call is
+exported once, reused by later calls and processes with the same results, and nothing read
+back is trusted blindly: no pickle, a file of another call or a damaged one is refused and
+made again. Its key holds what the programs are traced from, and nothing else."""
 
+import ast
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -223,8 +226,9 @@ def _twice_in_new_processes(script: str, store_in):
 
 def test_a_new_process_reuses_the_program_without_tracing(store_in):
     """A second process loads the stored program (no trace of the solve; XLA's compilation
-    from JAX's persistent cache) and gives the first process's answer. It never imports diffrax: `import jaxcrash` leaves
-    it until a solve is traced (`jaxcrash._engine.solve`), and the first process needs it for that."""
+    from JAX's persistent cache) and gives the first process's answer. It never imports
+    diffrax: `import jaxcrash` leaves it until a solve is traced (`jaxcrash._engine.solve`),
+    and the first process needs it for that."""
     script = (
         "import json, sys, jaxcrash as jc; from jaxcrash._engine import program_store as s; "
         "imported = 'diffrax' in sys.modules; "
@@ -273,8 +277,8 @@ def test_a_call_that_cannot_be_exported_runs_unstored_and_is_not_retried(store_i
 
 
 def test_staged_calls_are_stored_apart_and_match_one_program(store_in, monkeypatch):
-    """`peaks_and_crash_metrics` runs as two stages (`jaxcrash._engine.solve.StagedChunk`): the solve
-    and the metrics are two stored programs; a later process finds both (the metrics' key,
+    """`peaks_and_crash_metrics` runs as two stages (`jaxcrash._engine.solve.StagedChunk`): the
+    solve and the metrics are two stored programs; a later process finds both (the metrics' key,
     made from the solve's output types, is the same whether the solve was compiled or
     loaded), and the results are those of the store off."""
     model = jc.ProposedModel()
@@ -299,3 +303,114 @@ def test_a_stage_that_cannot_be_exported_runs_every_stage_unstored(store_in):
         )
         np.testing.assert_array_equal(out, 2.0 * (np.arange(3.0) + 1.0))
     assert store.counts["failed"] == 1 and store.counts["exported"] == 1
+
+
+def _key_with_sources(package):
+    """The key of one fixed call with the store's sources read from `package` (a copy of the
+    `jaxcrash` folder), computed afresh."""
+    store._environment_digest.cache_clear()
+    arrays = (jax.ShapeDtypeStruct((3,), np.float64),)
+    return store._call_key(_plus_one, jax.devices()[0], arrays, ())
+
+
+def _append(path, text="\n# edited\n"):
+    path.write_text(path.read_text() + text)
+
+
+def test_the_key_holds_the_model_and_engine_sources_only(tmp_path, monkeypatch):
+    """Editing or adding a module outside what the programs are traced from (a study, the
+    command line) keeps every key; editing or adding one of the engine's or the model's
+    modules, or a shared helper they import, changes it."""
+    package = tmp_path / "jaxcrash"
+    shutil.copytree(store.PACKAGE_ROOT, package, ignore=shutil.ignore_patterns("__pycache__"))
+    try:
+        with monkeypatch.context() as m:
+            m.setattr(store, "PACKAGE_ROOT", package)
+            first = _key_with_sources(package)
+            assert first is not None and store.source_digest() == store.source_digest(
+                store.PACKAGE_ROOT
+            )
+            _append(package / "cli.py")
+            _append(next((package / "studies").rglob("*.py")))
+            (package / "studies" / "added_study.py").write_text("X = 1\n")
+            (package / "added_module.py").write_text("Y = 2\n")
+            assert _key_with_sources(package) == first
+            for changed in ("_engine/solve.py", "_model/params.py", "_units.py"):
+                edited = package / changed
+                original = edited.read_bytes()
+                _append(edited)
+                assert _key_with_sources(package) != first, changed
+                edited.write_bytes(original)
+                assert _key_with_sources(package) == first
+            (package / "_engine" / "added.py").write_text("Z = 3\n")
+            assert _key_with_sources(package) != first
+    finally:
+        store._environment_digest.cache_clear()  # the real sources' digest again
+
+
+def _package_imports(path):
+    """Modules of the package (`jaxcrash.x.y`) that the module at `path` imports."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module)
+            names |= {f"{node.module}.{alias.name}" for alias in node.names}
+    return {name for name in names if name.startswith("jaxcrash.")}
+
+
+def test_the_key_holds_every_module_the_model_and_the_engine_import():
+    """What the programs are traced from includes the shared helpers below the model and the
+    engine (a constant of `jaxcrash._units` enters a traced program): every module of the
+    package that `_model` or `_engine` imports, directly or through another, is among the
+    store's sources."""
+    root = store.PACKAGE_ROOT
+    sources = set(store.traced_sources())
+    todo = [p for p in sources if p.parts[len(root.parts)] in ("_model", "_engine")]
+    seen = set()
+    while todo:
+        path = todo.pop()
+        if path in seen:
+            continue
+        seen.add(path)
+        for name in _package_imports(path):
+            base = root.joinpath(*name.split(".")[1:])
+            todo += [f for f in (base.with_suffix(".py"), base / "__init__.py") if f.is_file()]
+    assert seen <= sources, sorted(str(p.relative_to(root)) for p in seen - sources)
+
+
+def test_code_from_outside_the_package_is_keyed_by_its_source_file(tmp_path, monkeypatch):
+    """A user's function or model subclass with the same name but an edited file gets a new
+    key; code without a source file (typed into a notebook or `python -c`) gets none (the
+    call then runs unstored), so no stale program of edited user code is ever run."""
+    import importlib
+    import types
+
+    import equinox as eqx
+
+    source = tmp_path / "user_code.py"
+    text = (
+        "import jaxcrash as jc\n"
+        "def law(x):\n    return {} * x\n"
+        "class UserModel(jc.ProposedModel):\n    pass\n"
+    )
+    source.write_text(text.format("2.0"))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "user_code", raising=False)
+    module = importlib.import_module("user_code")
+    device, x = jax.devices()[0], jax.numpy.arange(3.0)
+    arrays, static = eqx.partition(module.UserModel(), eqx.is_array)
+    before = [store._call_key(module.law, device, (x,), None),
+              store._call_key(jc.peaks, device, arrays, static)]  # fmt: skip
+    source.write_text(text.format("3.0"))
+    after = [store._call_key(module.law, device, (x,), None),
+             store._call_key(jc.peaks, device, arrays, static)]  # fmt: skip
+    assert None not in before and before[0] != after[0] and before[1] != after[1]
+    plain = eqx.partition(jc.ProposedModel(), eqx.is_array)
+    assert store._call_key(jc.peaks, device, *plain) is not None  # jaxcrash's own: versioned
+
+    typed_in = types.ModuleType("typed_in")
+    exec("def law(x):\n    return x\n", typed_in.__dict__)
+    monkeypatch.setitem(sys.modules, "typed_in", typed_in)
+    assert store._call_key(typed_in.law, device, (x,), None) is None

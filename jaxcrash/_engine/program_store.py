@@ -13,16 +13,23 @@ So the key is a SHA-256 of:
 - the static part of the inputs (model structure, solver settings, windows) and the array
   leaves' types;
 - the function's qualified name;
-- the digest of the package's own source files;
-- the versions of jax, jaxlib, diffrax, equinox and lineax;
+- the digest of the sources a program is traced from (`source_digest`): the model's and the
+  engine's subpackages and the package's modules they import (`TRACED_SOURCES`), not the
+  studies, the command line or the docs;
+- the versions of jax, jaxlib, diffrax, equinox, lineax and optimistix;
 - the JAX settings that change a trace (64-bit mode, matmul precision, dtype and rank
   promotion);
 - the device's platform and kind.
 
-Any change to the code or the libraries therefore gives a new key. Inputs whose static part
-has no stable text (a closure, an object shown by address) are not stored; they run as before.
-What the key cannot see is a function of the package replaced while it runs (a monkeypatch in
-a test or a notebook): run such code with `JAXCRASH_CACHE=0`.
+Any change to the model's or the engine's code or to the libraries therefore gives a new key;
+an edit of a study, the command line or a document keeps every stored program. Inputs whose
+static part has no stable text (a closure, an object shown by address) are not stored; they
+run as before.
+Code from outside the package that a call traces (a model subclass, a voltage law or a
+function of the caller's own, or any node type of the inputs) is keyed by the source file of
+its module (`_foreign_sources`); where it has none (code typed into a notebook or `python -c`),
+the call runs unstored. What the key cannot see is a function replaced while the process
+runs (a monkeypatch in a test or a notebook): run such code with `JAXCRASH_CACHE=0`.
 
 **What is read back, and what can run.** A stored file is a line of text naming the format,
 a JSON header, and the bytes of `jax.export`'s own serialization (a flatbuffer holding
@@ -58,6 +65,7 @@ import json
 import logging
 import os
 import re
+import sys
 import tempfile
 from pathlib import Path
 
@@ -72,8 +80,8 @@ MEMORY_SLOTS = 16  # compiled programs kept in this process (most recently used)
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _CUSTOM_CALL = re.compile(r"custom_call @([\w.$-]+)")
 _PREPARED_CUSTOM_CALLS = re.compile(r"lapack_\w+")  # see `_prepare_custom_calls`
-_LIBRARIES = ("jax", "jaxlib", "diffrax", "equinox", "lineax")
-_PACKAGE = __name__.rpartition(".")[0]  # "jaxcrash": the only home of a stored node type
+_LIBRARIES = ("jax", "jaxlib", "diffrax", "equinox", "lineax", "optimistix")
+_PACKAGE = __name__.partition(".")[0]  # "jaxcrash": the only home of a stored node type
 # JAX settings that change what a trace produces.
 _TRACE_CONFIG = (
     "jax_enable_x64",
@@ -105,21 +113,46 @@ def clear_memory() -> None:
     _failed.clear()
 
 
-# The subpackages whose sources a program is traced from: an edit there makes stored programs
-# stale; an edit anywhere else does not.
-TRACED_LAYERS = ("_model", "_engine")
+# What a stored program is traced from: the model's and the engine's subpackages and the
+# modules of the package that they import (the shared helpers below them, such as
+# `jaxcrash._units`, whose constants enter a traced program; `tests/test_program_store.py`
+# checks that none is missing). An edit there makes stored programs stale; an edit anywhere
+# else (the studies, the command line, the docs) does not.
+TRACED_SOURCES = ("_model", "_engine", "_units.py", "_bounds.py", "_runtime.py", "_xla_cache.py")
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent  # the `jaxcrash` folder
+
+
+def traced_sources(package: Path | None = None) -> list[Path]:
+    """The source files of `TRACED_SOURCES` in `package` (default `PACKAGE_ROOT`): every
+    `.py` file of the subpackages, then the modules, in that order."""
+    package = PACKAGE_ROOT if package is None else package
+    files = []
+    for name in TRACED_SOURCES:
+        path = package / name
+        if path.is_dir():
+            files += sorted(path.rglob("*.py"))
+        elif path.is_file():
+            files.append(path)
+    return files
+
+
+def source_digest(package: Path | None = None) -> str:
+    """SHA-256 of `traced_sources(package)`: each file's path in the package and its bytes.
+    An edit of any other file (a study, the command line, a document) leaves it unchanged."""
+    package = PACKAGE_ROOT if package is None else package
+    digest = hashlib.sha256()
+    for path in traced_sources(package):
+        digest.update(path.relative_to(package).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
 
 
 @functools.cache
 def _environment_digest() -> str:
-    """Digest of the model's and the engine's sources (what a stored program is traced from;
-    not the studies, the CLI or the docs) and the libraries' versions (fixed for a process)."""
+    """Digest of the traced sources (`source_digest`) and the libraries' versions, fixed for a
+    process (computed once)."""
     digest = hashlib.sha256(f"format {FORMAT}".encode())
-    package = Path(__file__).resolve().parent.parent
-    for layer in TRACED_LAYERS:
-        for path in sorted((package / layer).rglob("*.py")):
-            digest.update(str(path.relative_to(package)).encode())
-            digest.update(path.read_bytes())
+    digest.update(source_digest().encode())
     for name, version in library_versions().items():
         digest.update(f"{name} {version}".encode())
     return digest.hexdigest()
@@ -157,11 +190,50 @@ def _trace_settings() -> tuple:
     return tuple(getattr(jax.config, name) for name in _TRACE_CONFIG)
 
 
+# Top-level packages whose code a key covers by their versions (`_LIBRARIES`) or that do not
+# change: their node types and functions need no source digest.
+_VERSIONED = frozenset((*_LIBRARIES, "jaxcrash", "builtins", "numpy", "ml_dtypes"))
+
+
+def _tree_types(treedef, found: set) -> set:
+    """The node types of a tree structure, all levels."""
+    node = treedef.node_data()
+    if node is not None:
+        found.add(node[0])
+    for child in treedef.children():
+        _tree_types(child, found)
+    return found
+
+
+def _foreign_sources(fn, arrays, static) -> str | None:
+    """Digest of the source files of the modules outside jaxcrash and the versioned libraries
+    whose code the call traces (the function, static functions, node types and their bases),
+    or None where such a module has no source file (then the call is not stored)."""
+    objects = [fn, *(leaf for leaf in jax.tree.leaves(static) if callable(leaf))]
+    for tree in (static, arrays):
+        for cls in _tree_types(jax.tree.structure(tree), set()):
+            objects += list(cls.__mro__)
+    modules = {getattr(obj, "__module__", None) or "builtins" for obj in objects}
+    digest = hashlib.sha256()
+    skip = _VERSIONED | sys.stdlib_module_names
+    for name in sorted(m for m in modules if m.partition(".")[0] not in skip):
+        path = getattr(sys.modules.get(name), "__file__", None)
+        if not path or not os.path.isfile(path):
+            return None
+        digest.update(f"{name}\n".encode())
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()
+
+
 def _call_key(fn, device, arrays, static) -> str | None:
     """The key of a call (see the module doc), or None where its static part has no stable
-    text."""
+    text or it traces code without a source file."""
+    foreign = _foreign_sources(fn, arrays, static)
+    if foreign is None:
+        return None
     text = "\n".join(
         [
+            foreign,
             _describe(fn),
             str(jax.tree.structure(static)),
             repr([_describe(leaf) for leaf in jax.tree.leaves(static)]),
