@@ -417,37 +417,6 @@ def worst_metric_error(values, refs) -> float:
 # ---- the methods ---------------------------------------------------------------------------
 
 
-def scipy_lsoda(speeds, volts, R, rtol=1e-6, atol=1e-8):
-    """scipy solve_ivp(LSODA) from Python, one scenario at a time, peaks from the solver's own
-    steps (as `engine.py`'s `scipy_run`): (seconds, peak vectors)."""
-    from scipy.integrate import solve_ivp
-
-    veh, mr, ab = R.resolve_params(None)
-    sols = []
-    t0 = time.perf_counter()
-    for s, v in zip(speeds, volts, strict=True):
-        y0 = np.zeros(11)
-        y0[4:8] = s
-        sols.append(
-            solve_ivp(
-                lambda t, y, v=v: R._proposed_rhs(t, y, v, veh, mr, ab)[:11],
-                (0.0, T_END),
-                y0,
-                method="LSODA",
-                rtol=rtol,
-                atol=atol,
-            )
-        )
-    seconds = time.perf_counter() - t0
-    vectors = []
-    for sol, v in zip(sols, volts, strict=True):
-        parts = R._proposed_parts(sol.y, v, veh, mr, ab)
-        dec = [np.max(-a) for a in parts["acc"]]
-        forces = [np.max(np.abs(parts["forces"][s])) for s in STAGES]
-        vectors.append(np.concatenate([sol.y[:4].max(axis=1), dec, forces]))
-    return seconds, np.asarray(vectors)
-
-
 def engine_call(kind, settings):
     """A call of the engine on (speeds, volts) returning (peak vectors (n, 12), metrics (n, 6)
     or None, failed lanes), blocked until done."""
@@ -778,8 +747,9 @@ def main():
     peer = Peer()
     ref_metrics = reference_metrics(peer, histories)
 
-    R = load_reference()
-    lsoda_s, lsoda_v = scipy_lsoda(speeds[:n_lsoda], volts[:n_lsoda], R)
+    from engine import scipy_run  # the suite's first-time-user row, the same call
+
+    lsoda_s, lsoda_v = scipy_run("LSODA", speeds[:n_lsoda], volts[:n_lsoda])
     k = min(n_ref, n_lsoda)
     rows = [
         {

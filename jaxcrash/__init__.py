@@ -37,12 +37,12 @@ from jaxcrash._engine.solve import SolverSettings as SolverSettings
 from jaxcrash._model.surrogates import smooth_max as smooth_max
 from jaxcrash._model.trajectory import Trajectory as Trajectory
 
-from importlib.metadata import version as _version
-
-__version__ = _version("jaxcrash")  # the installed distribution's (pyproject.toml)
-
 
 def __getattr__(name):
+    if name == "__version__":  # the installed distribution's (pyproject.toml), read on demand:
+        from importlib.metadata import version  # its lookup is a noticeable part of an import
+
+        return version("jaxcrash")
     # `PeakTracking` is a diffrax solver: importing it imports diffrax, which `import jaxcrash`
     # otherwise leaves until a solve is traced (see `jaxcrash._engine.solve`).
     if name == "PeakTracking":

@@ -10,7 +10,6 @@ is negative). The proposed model is taken at 2.5 V where the paper's table has o
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import jax
@@ -257,18 +256,10 @@ def table8(grid: PaperGrid) -> list[dict]:
 BUILDERS = {4: table4, 5: table5, 6: table6, 7: table7, 8: table8}
 
 
-def _cell(value) -> str:
-    if value == "":
-        return ""
-    if isinstance(value, float):
-        return f"{value:.10g}" if math.isfinite(value) else "nan"
-    return str(value)
-
-
 def write_csv(rows: list[dict], path: Path) -> None:
     """Write a table's rows as CSV (columns `COLUMNS`, floats to 10 significant digits, empty
     cells empty), atomically."""
-    atomic_write_csv(path, COLUMNS, ([row[c] for c in COLUMNS] for row in rows), cell=_cell)
+    atomic_write_csv(path, COLUMNS, ([row[c] for c in COLUMNS] for row in rows))
 
 
 def _pretty(value, digits=4) -> str:
