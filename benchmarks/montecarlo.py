@@ -5,11 +5,14 @@ Runs the example study (`experiments/montecarlo_example.toml`: Sobol samples of 
 
 - 1,000,000 samples on all local devices (peak RSS of the process, wall time);
 - a smaller study on 1 host device, on 2 host devices, and as 2 processes of 1 device each
-  over `jax.distributed` on 127.0.0.1 (the speed-ups).
+  over `jax.distributed` on 127.0.0.1 (the speed-ups);
+- the price of the crash metrics: the same samples through `jaxcrash.peaks` (peaks only) and
+  `jaxcrash.peaks_and_crash_metrics` (what the study runs) in ensembles of the study's size,
+  timed in turn in one process, with the metrics' error against histories 0.05 ms apart.
 
 Writes `benchmarks/MONTECARLO.md` (included in `RESULTS.md` by `benchmarks/engine.py`).
 
-    python benchmarks/montecarlo.py [--samples 1000000] [--small 40000]
+    python benchmarks/montecarlo.py [--samples 1000000] [--small 40000] [--compare 40000]
 """
 
 from __future__ import annotations
@@ -124,10 +127,94 @@ def run_two_processes(config: Path, out: Path) -> dict:
     return {"wall_s": wall, "summary": summary, "steady": steady_rate(out, summary["samples"])}
 
 
+def metrics_price(config_path: Path, rounds: int = 3, checked: int = 16) -> dict:
+    """In this process (its devices as the environment sets them): samples per second of the
+    study's samples through `peaks` and through `peaks_and_crash_metrics`, best of `rounds`
+    taken in turn after compilation; the largest difference of their peaks; the worst
+    relative error of the metrics of the first `checked` samples against `crash_metrics` on
+    a grid 0.05 ms apart at tight tolerances (`tests/test_crash_metrics.py` checks the same
+    bound against histories the steps land on)."""
+    import jax
+    import numpy as np
+
+    import jaxcrash as jc
+    from jaxcrash.studies.montecarlo import MonteCarloConfig
+    from jaxcrash.studies.montecarlo.config import ENSEMBLE
+    from jaxcrash.studies.montecarlo.run import build_inputs, draw_samples
+
+    config = MonteCarloConfig.from_file(config_path)
+    model, speeds, voltages = build_inputs(config, draw_samples(config))
+    settings = jc.SolverSettings(chunk_size=ENSEMBLE)
+    calls = {
+        "peaks": lambda: jc.peaks(model, speeds, voltages, settings=settings),
+        "peaks_and_crash_metrics": lambda: jc.peaks_and_crash_metrics(
+            model, speeds, voltages, settings=settings
+        ),
+    }
+    outputs = {name: jax.block_until_ready(call()) for name, call in calls.items()}
+    best = dict.fromkeys(calls, float("inf"))
+    for _ in range(rounds):
+        for name, call in calls.items():
+            start = time.perf_counter()
+            jax.block_until_ready(call())
+            best[name] = min(best[name], time.perf_counter() - start)
+    alone, (together, metrics) = outputs["peaks"], outputs["peaks_and_crash_metrics"]
+    peak_difference = max(
+        float(
+            np.max(
+                np.abs(np.asarray(a) - np.asarray(b)) / np.maximum(np.abs(np.asarray(b)), 1e-300)
+            )
+        )
+        for a, b in zip(jax.tree.leaves(together), jax.tree.leaves(alone), strict=True)
+        if np.issubdtype(np.asarray(b).dtype, np.floating)
+    )
+    head = jax.tree.map(  # the first samples' parameters (the per-sample (N,) leaves)
+        lambda leaf: leaf[:checked] if np.ndim(leaf) == 1 else leaf, model
+    )
+    tight = jc.SolverSettings(rtol=1e-9, atol=1e-11)
+    reference = jc.crash_metrics(
+        head, speeds[:checked], voltages[:checked], n_points=6001, settings=tight
+    )
+    errors = []
+    for name in jc.CrashMetrics.__dataclass_fields__:
+        ours = np.asarray(getattr(metrics, name))[:checked]
+        ref = np.asarray(getattr(reference, name))
+        both = np.isfinite(ours) & np.isfinite(ref)
+        errors.append(float(np.max(np.abs(ours[both] - ref[both]) / np.abs(ref[both]), initial=0)))
+    n = len(speeds)
+    return {
+        "samples": n,
+        "ensemble": ENSEMBLE,
+        "devices": jax.device_count(),
+        "rate": {name: n / t for name, t in best.items()},
+        "peak_difference": peak_difference,
+        "metric_error": max(errors),
+        "checked": checked,
+    }
+
+
+def run_metrics_price(config: Path) -> dict:
+    """`metrics_price` in a fresh process on every core as host devices."""
+    devices = os.cpu_count() or 1
+    code = (
+        "import json, sys; sys.path.insert(0, sys.argv[1]); import montecarlo; "
+        "print(json.dumps(montecarlo.metrics_price(__import__('pathlib').Path(sys.argv[2]))))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(HERE), str(config)],
+        env=_env(devices),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--samples", type=int, default=1_000_000)
     parser.add_argument("--small", type=int, default=40_000)
+    parser.add_argument("--compare", type=int, default=40_000)
     args = parser.parse_args()
     sys.path.insert(0, str(HERE))
     from engine import machine  # the same machine line as RESULTS.md
@@ -139,6 +226,7 @@ def main():
         one = run_one(small, tmp / "one", 1)
         two = run_one(small, tmp / "two", 2)
         procs = run_two_processes(small, tmp / "procs")
+        price = run_metrics_price(_config(tmp, args.compare))
     s = big["summary"]
     lines = [
         "## Monte Carlo at scale (`python benchmarks/montecarlo.py`)",
@@ -176,6 +264,31 @@ def main():
             f"2 processes {procs['steady'] / one['steady']:.2f}x. "
             f"{args.samples:,} samples: {s['done']:,} done, {s['failed']:,} failed. Rates after "
             "compilation come from the write times of the chunk files (the first chunk left out)."
+        ),
+        "",
+        (
+            f"The price of the crash metrics: the study's first {price['samples']:,} samples "
+            f"in ensembles of {price['ensemble']} lanes on {price['devices']} host devices, "
+            "in one process, each call timed in turn after compilation (best of 3)."
+        ),
+        "",
+        "| call | samples / s | ratio to peaks only |",
+        "|---|---:|---:|",
+    ]
+    peaks_only = price["rate"]["peaks"]
+    for name, rate in price["rate"].items():
+        lines.append(f"| `jaxcrash.{name}` | {rate:,.0f} | {rate / peaks_only:.2f}x |")
+    lines += [
+        (
+            f"| `jaxcrash montecarlo` ({args.samples:,} samples, after compilation, above) "
+            f"| {big['steady']:,.0f} | {big['steady'] / peaks_only:.2f}x |"
+        ),
+        "",
+        (
+            "The peaks of the two calls differ by at most "
+            f"{price['peak_difference']:.1e} relative (the same steps); the crash metrics of "
+            f"the first {price['checked']} samples are within {price['metric_error']:.1e} "
+            "relative of `jaxcrash.crash_metrics` on a grid 0.05 ms apart at rtol 1e-9."
         ),
         "",
     ]

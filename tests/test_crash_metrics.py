@@ -58,6 +58,20 @@ def test_triangular_pulse_clip_and_short_pulse_asi():
     assert float(asi_longitudinal(T, box)) == pytest.approx(150.0 * 0.4 / (12 * G), rel=1e-2)
 
 
+@pytest.mark.parametrize("centre", [0.05, 0.05013, 0.05025, 0.05041])
+def test_clip_of_a_triangle_is_exact_between_coarse_samples(centre):
+    """On the default 0.5 ms grid the window's start runs between the samples: a triangle's
+    clip is exact wherever its apex lies (starts on the samples only were off by up to
+    slope x half the spacing: 0.5 % here)."""
+    t = np.linspace(0.0, 0.3, 601)
+    peak, width = 400.0, 0.020
+    tri = np.clip(peak * (1 - np.abs(t - centre) / (width / 2)), 0.0, None)
+    exact = peak * (1 - 0.003 / width)
+    assert float(clip_deceleration(t, tri)) == pytest.approx(exact, rel=1e-12)
+    plateau = np.where((t > 0.0501) & (t < 0.0602), 300.0, 0.0)  # 10 ms on the interpolant
+    assert float(clip_deceleration(t, plateau)) == pytest.approx(300.0, rel=1e-12)
+
+
 def test_rebound_and_time_to_stop_of_an_oscillation():
     w, v0 = 2 * np.pi / 0.2, 10.0  # undamped: v = v0 cos(w t), stops at a quarter period
     v = v0 * np.cos(w * T)
@@ -118,19 +132,20 @@ def test_simulated_metrics_agree_with_the_peaks():
 
 @pytest.mark.parametrize("model", [jc.BaseModel(), jc.ProposedModel()], ids=lambda m: m.name)
 def test_peaks_and_metrics_from_one_solve_agree_with_their_own_solves(model):
-    """`jc.peaks_and_crash_metrics` (what `jaxcrash simulate` prints, one compilation) gives the
-    peaks of `jc.peaks` and the metrics of `jc.crash_metrics` to the solver's accuracy (its
-    steps land on the metrics' grid, so they differ from both)."""
+    """`jc.peaks_and_crash_metrics` (what `jaxcrash simulate` and `jaxcrash montecarlo` use)
+    makes the steps of `jc.peaks`, so it gives its peaks; its metrics, read from the dense
+    output of those steps, agree with those of `jc.crash_metrics` (a solve without the
+    deceleration control) to the solver's accuracy."""
     speeds, volts = np.array([25.0, 80.0]) * KMH, np.array([2.5, 0.4])
     p, metrics = jc.peaks_and_crash_metrics(model, speeds, volts)
     p_alone = jc.peaks(model, speeds, volts)
     metrics_alone = jc.crash_metrics(model, speeds, volts)
     for field in ("displacement_m", "deceleration_ms2", "mr_energy_paper_J", "mr_work_J"):
         if getattr(p_alone, field) is not None:
-            np.testing.assert_allclose(getattr(p, field), getattr(p_alone, field), rtol=1e-4)
+            np.testing.assert_allclose(getattr(p, field), getattr(p_alone, field), rtol=1e-9)
     for stage, force in p_alone.force_N.items():
-        np.testing.assert_allclose(p.force_N[stage], force, rtol=1e-4)
-    np.testing.assert_allclose(p.deceleration_time_s, p_alone.deceleration_time_s, atol=5e-4)
+        np.testing.assert_allclose(p.force_N[stage], force, rtol=1e-9)
+    np.testing.assert_allclose(p.deceleration_time_s, p_alone.deceleration_time_s, atol=1e-9)
     np.testing.assert_array_equal(p.status, 0)
     for name in CRASH_METRIC_NAMES:
         np.testing.assert_allclose(
@@ -139,3 +154,24 @@ def test_peaks_and_metrics_from_one_solve_agree_with_their_own_solves(model):
     lone_p, lone_metrics = jc.peaks_and_crash_metrics(model, speeds[1], volts[1])
     np.testing.assert_allclose(lone_p.deceleration_ms2, p.deceleration_ms2[1], rtol=1e-4)
     assert lone_metrics.asi == pytest.approx(float(metrics.asi[1]), rel=1e-4)
+
+
+def test_metrics_from_the_dense_output_agree_with_a_fine_grid():
+    """The metrics on the default 0.5 ms grid, read from the dense output of the solver's own
+    steps, are within 1e-4 of the same definitions on histories 0.05 ms apart that the steps
+    land on, at tight tolerances (the grid's accuracy bound, docs/model.md)."""
+    model = jc.ProposedModel()
+    speeds, volts = np.array([20.0, 45.0, 100.0]) * KMH, np.array([2.5, 0.0, 1.2])
+    tight = jc.SolverSettings(rtol=1e-9, atol=1e-11)
+    fine = jc.simulate(model, speeds, volts, n_points=6001, settings=tight)
+    windows = tuple(window_samples(0.3, 6001, w) for w in (0.003, 0.05))
+    reference = crash_metrics_from_histories(fine.t, fine.x, fine.v, fine.a, windows)
+    _, metrics = jc.peaks_and_crash_metrics(model, speeds, volts)
+    for name in CRASH_METRIC_NAMES:
+        np.testing.assert_allclose(
+            getattr(metrics, name),
+            getattr(reference, name),
+            rtol=1e-4,
+            atol=1e-9,
+            err_msg=name,
+        )

@@ -21,7 +21,7 @@ from jaxcrash._model.crash_metrics import (
     CLIP_WINDOW_S,
     CrashMetrics,
     check_metrics_t_end,
-    crash_metrics_from_histories,
+    crash_metrics_from_rows,
     window_samples,
 )
 from jaxcrash._bounds import MAX_POINTS, MAX_POINTS_WHY, check_count
@@ -39,8 +39,9 @@ from jaxcrash._engine.solve import (
     DEFAULT_SETTINGS,
     SolverSettings,
     StagedChunk,
-    chunk_history_and_peaks,
+    chunk_metric_rows,
     chunk_peaks,
+    chunk_peaks_and_metric_rows,
     chunk_trajectory,
     is_lane_leaf,
     run_in_chunks,
@@ -81,10 +82,10 @@ def _trajectory_chunk(lane_inputs, shared):
     return assemble(model, states, voltage, status), stats
 
 
-def _lane_crash_metrics(model, ts, states, voltage, windows) -> CrashMetrics:
-    """Crash metrics of one lane from its states (T, state) at the grid times `ts`."""
-    a = jax.vmap(lambda y: model.accelerations(y, voltage))(states)
-    return crash_metrics_from_histories(ts, states[:, :4], states[:, 4:8], a, windows)
+def _lane_crash_metrics(ts, rows, windows) -> CrashMetrics:
+    """Crash metrics of one lane from its metric rows (T, 4) at the grid times `ts`
+    (`jaxcrash._engine.lanes.metric_rows`)."""
+    return crash_metrics_from_rows(ts, *jnp.unstack(rows, axis=-1), windows)
 
 
 def _grid_inputs(lane_inputs, shared):
@@ -100,36 +101,34 @@ def _grid_inputs(lane_inputs, shared):
 
 def _crash_solve(lane_inputs, shared):
     model, speed, voltage, ts, _, settings, preenergised = _grid_inputs(lane_inputs, shared)
-    return chunk_trajectory(model, speed, voltage, ts, settings, preenergised)
+    return chunk_metric_rows(model, speed, voltage, ts, settings, preenergised)
 
 
 def _crash_metrics_of(lane_inputs, shared, solved):
-    model, _, voltage, ts, windows, _, _ = _grid_inputs(lane_inputs, shared)
-    states, status, stats = solved
+    _, _, _, ts, windows, _, _ = _grid_inputs(lane_inputs, shared)
+    rows, status, stats = solved
 
-    def lane(model, states, voltage, status):
-        metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
-        return mask_failed(metrics, status), status
+    def lane(rows, status):
+        return mask_failed(_lane_crash_metrics(ts, rows, windows), status), status
 
-    assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, 0, 0))
-    return assemble(model, states, voltage, status), stats
+    return jax.vmap(lane, in_axes=(-1, 0))(rows, status), stats
 
 
 def _crash_and_peaks_solve(lane_inputs, shared):
     model, speed, voltage, ts, _, settings, preenergised = _grid_inputs(lane_inputs, shared)
-    return chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised)
+    return chunk_peaks_and_metric_rows(model, speed, voltage, ts, settings, preenergised)
 
 
 def _crash_and_peaks_of(lane_inputs, shared, solved):
-    model, _, voltage, ts, windows, _, _ = _grid_inputs(lane_inputs, shared)
-    states, tracked, y_end, status, stats = solved
+    model, _, _, ts, windows, _, _ = _grid_inputs(lane_inputs, shared)
+    rows, tracked, y_end, status, stats = solved
 
-    def lane(model, states, tracked, y_end, voltage, status):
-        metrics = _lane_crash_metrics(model, ts, states, voltage, windows)
+    def lane(model, rows, tracked, y_end, status):
+        metrics = _lane_crash_metrics(ts, rows, windows)
         return peaks_from_tracking(model, tracked, y_end, status), mask_failed(metrics, status)
 
-    assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, -1, -1, 0, 0))
-    return assemble(model, states, tracked, y_end, voltage, status), stats
+    assemble = jax.vmap(lane, in_axes=(model_axes(model), -1, -1, -1, 0))
+    return assemble(model, rows, tracked, y_end, status), stats
 
 
 # The solve and the metrics compile at once (see `StagedChunk`).
@@ -307,10 +306,12 @@ def crash_metrics(
 
     Arguments as for `peaks`; the metrics come from the solution on `n_points` equally spaced
     times over [0, t_end] (default 0.5 ms apart: fine enough for the 3 ms clip and the 50 ms
-    ASI window; each saved time costs about as much as a few solver steps, and the accuracy
-    of the default grid against a finer one is in `benchmarks/RESULTS.md`). Batches run in
-    ensembles of at most 512 lanes unless
-    `settings.chunk_size` says otherwise (each ensemble holds its histories in memory).
+    ASI window; every metric within 1e-4 of its value on a 0.05 ms grid,
+    `docs/decisions/0016-metrics-from-dense-output.md`), read from the solver's dense output
+    inside its steps: the steps do not land on the grid. Without the deceleration error
+    control (so that reverse-mode gradients hold, see `jaxcrash._engine.solve.chunk_trajectory`).
+    Batches run in ensembles of at most 512 lanes unless `settings.chunk_size` says otherwise
+    (each ensemble holds the metrics' histories in memory).
     Returns a `CrashMetrics` module (fields with the batch shape as leading axes).
 
     **Raises** `ValueError` (before any solve) for invalid inputs, among them a `t_end`
@@ -344,12 +345,12 @@ def peaks_and_crash_metrics(
     compilation instead of two: what `jaxcrash simulate` prints). Arguments as for
     `crash_metrics`.
 
-    The steps land on the `n_points` times of the metrics' grid, so the located peaks come
-    from shorter steps than those of `peaks` and agree with them to the solver's accuracy.
-    The deceleration error control of `settings` applies, as in `peaks`; for reverse-mode
+    The solve makes the steps of `peaks`, so its peaks are those of `peaks`; the metrics'
+    histories are read from the dense output inside those steps, so they cost little more
+    than a peak solve (throughput: `benchmarks/MONTECARLO.md`). The deceleration error
+    control of `settings` applies, as in `peaks`, so the metrics differ from those of
+    `crash_metrics` (which runs without it) to the solver's accuracy; for reverse-mode
     gradients use `peaks` and `crash_metrics` (see `jaxcrash._engine.solve.chunk_trajectory`).
-    It saves compilation, not run time: for a batch the two separate solves run faster,
-    because the peak tracker here works on every one of the grid's short steps.
     """
     model, speed, voltage, grid, settings, shape = _metrics_inputs(
         model, speed, voltage, t_end, n_points, settings

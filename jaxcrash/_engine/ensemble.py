@@ -23,7 +23,14 @@ from diffrax._root_finder import use_stepsize_tol  # private in diffrax 0.7; pin
 from jaxcrash._engine import lanes as _lanes
 from jaxcrash._engine.adjoint import StoredStepsAdjoint
 from jaxcrash._engine.imex import LinearImplicitARK, SparsityPattern
-from jaxcrash._engine.lanes import energy, lane_vector_field, observe, over_lanes, vector_field
+from jaxcrash._engine.lanes import (
+    energy,
+    lane_vector_field,
+    metric_rows,
+    observe,
+    over_lanes,
+    vector_field,
+)
 from jaxcrash._model.outputs import (
     STATUS_MAX_STEPS,
     STATUS_NON_FINITE,
@@ -178,24 +185,62 @@ def _stats(solution: dfx.Solution, lanes: int) -> dict:
     }
 
 
-def tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts):
+def _metric_saveat(ts, save):
+    """Save `save(t, y, args)` at the times `ts` (interpolated on the dense output, the steps
+    do not land on them) and the final state."""
+    return dfx.SaveAt(
+        subs=[dfx.SubSaveAt(ts=ts, fn=save), dfx.SubSaveAt(t1=True)], solver_state=True
+    )
+
+
+def tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts=None):
     """The tracked ensemble solve of `jaxcrash._engine.solve.chunk_peaks` (`ts` None: only the
-    end is saved) and `chunk_history_and_peaks` (the steps land on the times `ts`, which are saved):
-    (saved states, tracked maxima (Q, N), final states (state, N), status (N,), stats)."""
+    end is saved) and `chunk_peaks_and_metric_rows` (the rows of `metric_rows` are also saved
+    at the times `ts`, read from the dense output: the steps are those of the peak solve):
+    (saved rows (T, 4, N) or None, tracked maxima (Q, N), final states (state, N),
+    status (N,), stats)."""
     lanes = speed.shape[0]
     inner = resolved_solver(settings, model, lanes)
     solver = PeakTracking(
         inner, observe=observe, invariant=energy, interpolation=settings.peak_interpolation
     )
-    saveat = dfx.SaveAt(t1=ts is None, ts=ts, solver_state=True)
+    if ts is None:
+        saveat = dfx.SaveAt(t1=True, solver_state=True)
+    else:
+        saveat = _metric_saveat(ts, metric_rows)
+        t_end = ts[-1]
     solution = _diffeqsolve(
-        model, speed, voltage, t_end, settings, saveat, solver, preenergised, ts
+        model, speed, voltage, t_end, settings, saveat, solver, preenergised, None
     )
     tracked: TrackedMaxima = tracked_result(solution)
-    y_end = solution.ys[-1]
+    rows, y_end = (None, solution.ys) if ts is None else solution.ys
+    y_end = y_end[-1]
     alive = _lane_alive(solver, solution.solver_state, lanes)
-    status = _status(solution, alive, solution.ys, tracked.value)
-    return solution.ys, tracked, y_end, status, _stats(solution, lanes)
+    status = _status(solution, alive, y_end, tracked.value, rows)
+    return rows, tracked, y_end, status, _stats(solution, lanes)
+
+
+def metric_rows_solve(model, speed, voltage, ts, settings, preenergised):
+    """The untracked ensemble solve of `jaxcrash._engine.solve.chunk_metric_rows`, without the
+    deceleration error control (as `trajectory_solve`): (rows of `metric_rows` (T, 4, N) at
+    the times `ts`, read from the dense output, status (N,), stats)."""
+    lanes = speed.shape[0]
+    without_rate_control = dataclasses.replace(settings, deceleration_tolerance=None)
+    solver = resolved_solver(without_rate_control, model, lanes)
+    solution = _diffeqsolve(
+        model,
+        speed,
+        voltage,
+        ts[-1],
+        settings,
+        _metric_saveat(ts, metric_rows),
+        solver,
+        preenergised,
+        None,
+    )
+    rows, y_end = solution.ys
+    alive = _lane_alive(solver, solution.solver_state, lanes)
+    return rows, _status(solution, alive, rows, y_end), _stats(solution, lanes)
 
 
 def trajectory_solve(model, speed, voltage, ts, settings, preenergised):

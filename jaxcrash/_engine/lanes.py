@@ -12,6 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from jaxcrash._model.crash_metrics import BODY, OCCUPANT
 from jaxcrash._model.outputs import observables, total_energy
 
 SMALL_ENSEMBLE = 64  # lanes up to which an ensemble is compiled for a short compile
@@ -90,3 +91,17 @@ def energy(t, y, args):
     """The ensemble's total energy (N,) [J], the invariant whose drift the solve tracks."""
     model, voltage = args
     return over_lanes(lambda m, yy, v: _lane_energy(m, yy))(model, y, voltage)
+
+
+@eqx.filter_jit
+def _lane_metric_rows(model, y, voltage):
+    a = model.accelerations(y, voltage)
+    return y[BODY], y[4 + BODY], a[BODY], a[OCCUPANT]
+
+
+def metric_rows(t, y, args):
+    """What the crash metrics need of the ensemble at one time (4, N): the body's (M3)
+    displacement [m], velocity [m/s] and acceleration [m/s^2], and the occupant's (M4)
+    acceleration [m/s^2] (`jaxcrash._model.crash_metrics.crash_metrics_from_rows`)."""
+    model, voltage = args
+    return jnp.stack(over_lanes(_lane_metric_rows)(model, y, voltage))

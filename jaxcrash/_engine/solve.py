@@ -75,8 +75,8 @@ class SolverSettings(eqx.Module):
       accurately than the state; smaller multiples are more accurate for more steps (the
       measured trade-off: `benchmarks/RESULTS.md`, `docs/decisions/`). Lanes of a larger
       ensemble share smaller steps and are more accurate. It applies to peak solves
-      (`peaks`, `peaks_and_crash_metrics`); history solves (`simulate`, `crash_metrics`) step
-      onto every output time and run without it (see `chunk_trajectory`).
+      (`peaks`, `peaks_and_crash_metrics`); `simulate` (which steps onto every output time)
+      and `crash_metrics` run without it (see `chunk_trajectory`).
     - `peak_interpolation`: the cubic a peak is located on inside a step, in peak solves:
       `"hermite"` (default: end values and exact end slopes) or `"dense"` (end values and two
       inner values on the solver's dense output; see `jaxcrash._engine.tracking`). The dense cubic
@@ -156,14 +156,24 @@ def chunk_trajectory(model, speed, voltage, ts, settings, preenergised):
     return trajectory_solve(model, speed, voltage, ts, settings, preenergised)
 
 
-def chunk_history_and_peaks(model, speed, voltage, ts, settings, preenergised):
-    """One chunk of N lanes in ONE solve, for a report of the same crashes' histories and
-    peaks: (states (T, state, N) at times `ts`, tracked maxima (Q, N), final states
-    (state, N), status (N,), stats). The steps land on every time of `ts` and the peaks are
-    located inside them as in `chunk_peaks`, with the deceleration error control of
-    `settings` (so not meant for reverse-mode gradients of the histories, see
-    `chunk_trajectory`): one compilation where `chunk_peaks` and `chunk_trajectory` take
-    two."""
+def chunk_metric_rows(model, speed, voltage, ts, settings, preenergised):
+    """One chunk of N lanes for the crash metrics: (rows (T, 4, N) at times `ts`, status (N,),
+    stats); the rows are those of `jaxcrash._engine.lanes.metric_rows` (body displacement,
+    velocity and acceleration, occupant acceleration), read from the solver's dense output
+    inside its steps, which do not land on `ts`. Without the deceleration error control, as
+    `chunk_trajectory` (so that reverse-mode gradients hold)."""
+    from jaxcrash._engine.ensemble import metric_rows_solve  # see the module doc
+
+    return metric_rows_solve(model, speed, voltage, ts, settings, preenergised)
+
+
+def chunk_peaks_and_metric_rows(model, speed, voltage, ts, settings, preenergised):
+    """One chunk of N lanes in ONE solve, for the peaks and crash metrics of the same crashes:
+    (rows (T, 4, N) at times `ts` as in `chunk_metric_rows`, tracked maxima (Q, N), final
+    states (state, N), status (N,), stats). The steps, and so the peaks, are exactly those of
+    `chunk_peaks` (the rows are read from the dense output), with the deceleration error
+    control of `settings`: not meant for reverse-mode gradients of the rows (see
+    `chunk_trajectory`)."""
     from jaxcrash._engine.ensemble import tracked_solve  # see the module doc
 
     return tracked_solve(model, speed, voltage, ts[-1], settings, preenergised, ts)

@@ -109,14 +109,30 @@ def _concrete_window(t, window: float) -> int:
 
 def clip_deceleration(t, deceleration, window: float = CLIP_WINDOW_S, k=None) -> jax.Array:
     """Highest level the deceleration stays at or above for `window` seconds [m/s^2]:
-    max over t of min of `deceleration` over [t, t + window] (samples on a uniform grid;
-    `k`, the window in grid intervals, where t is traced)."""
+    max over t of min of `deceleration` over [t, t + window], of the piecewise-linear
+    interpolant of the samples on a uniform grid (`k`, the window in grid intervals, where t
+    is traced).
+
+    The window's start runs continuously, not only over the samples: inside a grid interval
+    both ends of the window move linearly, the samples strictly inside stay, and the best
+    start is an end of the interval or where the two ends' values cross. Its error is second
+    order in the spacing, where starts on the samples only are first order (on the default
+    0.5 ms grid: 4e-4 relative against a 0.05 ms grid, against below 1e-4 for this one;
+    `docs/decisions/0011-crash-metrics-grid.md`)."""
     k = _concrete_window(t, window) if k is None else k
-    n = deceleration.shape[-1] - k
-    lowest = deceleration[..., :n]
-    for i in range(1, k + 1):  # k is a few tens; each slice is a whole-batch operation
-        lowest = jnp.minimum(lowest, deceleration[..., i : i + n])
-    return _max_by_index(lowest)
+    d = deceleration
+    n = d.shape[-1] - k - 1  # grid intervals a window's start can lie in
+    start, start_next = d[..., :n], d[..., 1 : n + 1]
+    end, end_next = d[..., k : k + n], d[..., k + 1 : k + 1 + n]
+    inside = start_next
+    for i in range(2, k + 1):  # k is a few tens; each slice is a whole-batch operation
+        inside = jnp.minimum(inside, d[..., i : i + n])
+    gap, gap_next = start - end, start_next - end_next  # start minus end, both interval ends
+    crossing = gap * gap_next < 0
+    fraction = jnp.where(crossing, gap / jnp.where(crossing, gap - gap_next, 1.0), 0.0)
+    ends = jnp.maximum(jnp.minimum(start, end), jnp.minimum(start_next, end_next))
+    best = jnp.where(crossing, jnp.maximum(ends, start + fraction * (start_next - start)), ends)
+    return _max_by_index(jnp.minimum(best, inside))
 
 
 def _take(a, index):
@@ -301,15 +317,24 @@ def crash_metrics_from_histories(t, x, v, a, windows=None) -> CrashMetrics:
     `x`, `v`, `a` (..., T, 4): displacement [m], velocity [m/s] and acceleration [m/s^2] of
     M1..M4 (a `Trajectory`'s fields). `windows`: the 3 ms and 50 ms windows in grid intervals
     (`window_samples`), needed where t is traced."""
+    return crash_metrics_from_rows(
+        t, x[..., BODY], v[..., BODY], a[..., BODY], a[..., OCCUPANT], windows
+    )
+
+
+def crash_metrics_from_rows(t, x_body, v_body, a_body, a_occupant, windows=None) -> CrashMetrics:
+    """Metrics from the histories they need, on a uniform grid starting at impact: `t`
+    (..., T) [s]; the body's (M3) displacement `x_body` [m], velocity `v_body` [m/s] and
+    acceleration `a_body` [m/s^2], and the occupant's (M4) acceleration `a_occupant`
+    [m/s^2], each (..., T). `windows` as for `crash_metrics_from_histories`."""
     k_clip, k_asi = (None, None) if windows is None else windows
-    t = jnp.broadcast_to(t, x.shape[:-1])
-    x_body, v_body, a_body = x[..., BODY], v[..., BODY], a[..., BODY]
+    t = jnp.broadcast_to(t, x_body.shape)
     rebound = jnp.maximum(refined_max(t, -v_body, -a_body), 0.0)
     return CrashMetrics(
         max_crush_m=refined_max(t, x_body, v_body),
         time_to_stop_s=time_to_stop(t, v_body),
         rebound_velocity_ms=rebound,
-        occupant_clip3ms_ms2=clip_deceleration(t, -a[..., OCCUPANT], k=k_clip),
+        occupant_clip3ms_ms2=clip_deceleration(t, -a_occupant, k=k_clip),
         olc_ms2=occupant_load_criterion(t, v_body, x_body),
         asi=asi_longitudinal(t, a_body, k=k_asi),
     )

@@ -5,7 +5,7 @@
   through each input's inverse CDF. They depend only on the config (and its seed): the same for
   every chunk size, device count and process count.
 - **Execution** (`run`): chunks of `chunk_size` samples go through the batch engine
-  (`peaks` and `crash_metrics`) in fixed ensembles of `ENSEMBLE` lanes, so every sample's
+  (`peaks_and_crash_metrics`: one solve) in fixed ensembles of `ENSEMBLE` lanes, so every sample's
   result is independent of the chunk size, the devices and the processes (chunk sizes are
   rounded to a multiple of `ENSEMBLE`). Each finished chunk is written atomically
   (`chunks/chunk-NNNNNN.parquet`, renamed into place). Failed lanes are kept with their
@@ -166,7 +166,7 @@ def evaluate(config: MonteCarloConfig, samples: dict, index: slice) -> dict[str,
     """Inputs and metrics of samples `index`, as columns."""
     import warnings
 
-    from jaxcrash._engine.api import crash_metrics, peaks
+    from jaxcrash._engine.api import peaks_and_crash_metrics
     from jaxcrash._engine.solve import SolverSettings
 
     model, speeds, voltages = build_inputs(config, samples, index)
@@ -179,8 +179,7 @@ def evaluate(config: MonteCarloConfig, samples: dict, index: slice) -> dict[str,
     }
     with warnings.catch_warnings():  # failed lanes are counted in the summary instead
         warnings.simplefilter("ignore", RuntimeWarning)
-        p = peaks(model, speeds, voltages, **options)
-        c = crash_metrics(model, speeds, voltages, **options)
+        p, c = peaks_and_crash_metrics(model, speeds, voltages, **options)
     columns = {"sample": np.arange(config.samples)[index]}
     columns.update({k: v[index] for k, v in samples.items()})
     columns.update(flatten_metrics(p, c))
