@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
+from jaxcrash._engine.lanes import compile_options
 from jaxcrash._model.outputs import STATUS_MAX_STEPS
 
 KMH = 1.0 / 3.6
@@ -22,6 +23,12 @@ CHECKPOINTED = jc.SolverSettings(adjoint=dfx.RecursiveCheckpointAdjoint())
 STORED = jc.SolverSettings(adjoint=jc.StoredStepsAdjoint(from_lanes=1))
 PEAK_FIELDS = ("deceleration_ms2", "displacement_m", "force_N", "mr_work_J", "mr_energy_paper_J")
 TIME_FIELDS = ("deceleration_time_s", "displacement_time_s", "force_time_s")
+
+
+def _jit(fn):
+    """`fn` jitted as the engine compiles a small ensemble (its gradient programs here are
+    of 3 lanes): a shorter compile, the same arithmetic, rounding aside."""
+    return eqx.filter_jit(fn, compiler_options=compile_options(jax.devices()[:1]))
 
 
 def _weighted_outputs(result, weights):
@@ -36,7 +43,7 @@ def _gradient(model, settings, weights, speeds=SPEEDS, voltages=VOLTAGES):
     def value(m):
         return _weighted_outputs(jc.peaks(m, speeds, voltages, settings=settings), weights)
 
-    return eqx.filter_jit(eqx.filter_grad(value))(model)
+    return _jit(eqx.filter_grad(value))(model)
 
 
 def _weights(model, fields):
@@ -75,7 +82,7 @@ def test_gradient_matches_central_differences_over_a_batch():
     def mean_peak(m):
         return jnp.mean(jc.peaks(m, SPEEDS, VOLTAGES, settings=settings).deceleration_ms2[:, 3])
 
-    grad = eqx.filter_jit(eqx.filter_grad(mean_peak))(model).params()
+    grad = _jit(eqx.filter_grad(mean_peak))(model).params()
     for name in ("vehicle.M4", "absorber.c3", "mr.c1b"):
         value = float(model.params()[name])
         h = 1e-5 * value
@@ -85,10 +92,16 @@ def test_gradient_matches_central_differences_over_a_batch():
         assert grad[name] == pytest.approx(fd, rel=3e-4), name
 
 
+def _gradient_program(fn, model, settings) -> str:
+    """The traced program (jaxpr) of the gradient of `fn(model, settings)`."""
+    return str(eqx.filter_make_jaxpr(eqx.filter_grad(lambda m: fn(m, settings)))(model)[0])
+
+
 def test_other_solves_fall_back_to_recursive_checkpointing():
     # A saved history (`simulate`) is not a peak solve, and by default a small ensemble is
     # not taken either: the adjoint hands both to diffrax's recursive checkpointing, so the
-    # settings give the same derivative to the last bit.
+    # settings trace the same gradient program (and so give the same derivative to the last
+    # bit), while a solve the adjoint takes traces another.
     model = jc.ProposedModel()
     ts = jnp.linspace(0.0, 0.05, 11)
 
@@ -98,10 +111,12 @@ def test_other_solves_fall_back_to_recursive_checkpointing():
     def mean_peak(m, settings):
         return jnp.mean(jc.peaks(m, SPEEDS, VOLTAGES, settings=settings).deceleration_ms2)
 
-    for fn, ours in ((final_crush, STORED), (mean_peak, jc.SolverSettings())):
-        a = eqx.filter_grad(fn)(model, ours)
-        b = eqx.filter_grad(fn)(model, CHECKPOINTED)
-        assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    checkpointed = _gradient_program(mean_peak, model, CHECKPOINTED)
+    assert _gradient_program(mean_peak, model, jc.SolverSettings()) == checkpointed
+    assert _gradient_program(mean_peak, model, STORED) != checkpointed
+    assert _gradient_program(final_crush, model, STORED) == _gradient_program(
+        final_crush, model, CHECKPOINTED
+    )
 
 
 def test_a_differentiated_solve_past_its_stored_steps_is_flagged():

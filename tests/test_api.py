@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 
 import jaxcrash as jc
+from jaxcrash._engine.lanes import compile_options
 
 KMH = 1 / 3.6
+
+
+def _jit(fn):
+    """`fn` jitted as the engine compiles a small ensemble (the gradient programs here are of a
+    few lanes): a shorter compile, the same arithmetic, rounding aside."""
+    return eqx.filter_jit(fn, compiler_options=compile_options(jax.devices()[:1]))
 
 
 def _close(a, b, rtol=1e-12):
@@ -149,7 +156,8 @@ def test_gradients_match_finite_differences(interpolation):
         p = jc.peaks(m, s, 2.5, settings=settings)
         return jnp.stack([fn(p) for fn in METRICS.values()])
 
-    grad_model, grad_speed = eqx.filter_jacrev(lambda ms: metrics(*ms))((model, jnp.asarray(speed)))
+    jacobian = _jit(eqx.filter_jacrev(lambda ms: metrics(*ms)))
+    grad_model, grad_speed = jacobian((model, jnp.asarray(speed)))
     cases = [
         ("absorber.c3", 75_000.0),
         ("vehicle.M4", 80.0),
