@@ -255,13 +255,19 @@ def build_peer():
         out[0] = refined_max(t, x, v)
         out[1] = first_crossing(t, -v)
         out[2] = max(refined_max(t, -v, -a), 0.0)
-        k = round(0.003 / dt)  # the 3 ms clip
-        clip = -np.inf
-        for i in range(n - k):
-            lowest = np.inf
-            for j in range(i, i + k + 1):
-                lowest = min(lowest, -a_occupant[j])
-            clip = max(clip, lowest)
+        k = round(0.003 / dt)  # the 3 ms clip: windows starting anywhere on the
+        clip = -np.inf  # piecewise-linear interpolant of the samples
+        for i in range(n - k - 1):
+            inside = np.inf
+            for j in range(i + 1, i + k + 1):
+                inside = min(inside, -a_occupant[j])
+            start, start_next = -a_occupant[i], -a_occupant[i + 1]
+            end, end_next = -a_occupant[i + k], -a_occupant[i + k + 1]
+            best = max(min(start, end), min(start_next, end_next))
+            gap, gap_next = start - end, start_next - end_next
+            if gap * gap_next < 0:  # the window's two ends cross inside the interval
+                best = max(best, start + gap / (gap - gap_next) * (start_next - start))
+            clip = max(clip, min(best, inside))
         out[3] = clip
         v0 = v[0]
         t1 = first_crossing(t, v0 * t - x - 0.065)  # 65 mm free flight
@@ -707,6 +713,31 @@ def report(args, n, n_ref, n_lsoda, rows, matched, peers, loads, started, second
                 head + f"| rtol {p['rtol']:g} ({p['rate']:,.0f} / s) | {p['peak_error']:.1e} "
                 f"| {fmt_error(p['metric_error'])} | {ratio:.2f}x |"
             )
+    lead = {}
+    for e, _, ratio in matched:
+        if ratio is not None and "(default settings)" in e["method"]:
+            lead["peaks and crash metrics" if e["metrics"] else "peaks"] = ratio
+    first_time = rows[0]["rate"]
+    default = next(
+        (r for r in rows[1:] if r["method"] == "jaxcrash.peaks (default settings)"), None
+    )
+    if lead:
+        lines += [
+            "",
+            (
+                "The engine's lead at matched peak accuracy, default settings: "
+                + ", ".join(f"{kind} {ratio:.2f}x" for kind, ratio in lead.items())
+                + " (the goal: 10x, "
+                + ("met" if min(lead.values()) >= 10 else "not met")
+                + ")"
+                + (
+                    f"; against scipy LSODA from Python, peaks {default['rate'] / first_time:.0f}x "
+                    "(the goal: 300x)."
+                    if default
+                    else "."
+                )
+            ),
+        ]
     tight = sorted((p for p in peers if not p["metrics"]), key=lambda p: p["rtol"])[:2]
     if len(tight) == 2 and tight[0]["peak_error"] > 0.9 * tight[1]["peak_error"]:
         lines += [
