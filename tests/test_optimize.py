@@ -58,6 +58,9 @@ def test_constant_schedule_is_the_passive_model_and_feedback_is_bounded():
 
 def test_schedule_gradient_matches_central_differences():
     import equinox as eqx
+    import jax
+
+    from jaxcrash._engine.lanes import compile_options
 
     speed, levels = 56 * KMH, (0.6, 0.3, 0.8)
 
@@ -65,7 +68,11 @@ def test_schedule_gradient_matches_central_differences():
         return jc.peaks(model, speed, 2.5, settings=TIGHT).force_N["mr"]
 
     model = SemiActiveModel(control=VoltageSchedule((0.0, 0.02, 0.1), levels))
-    grads = eqx.filter_grad(peak)(model).control.levels
+    # Jitted as the engine compiles a small ensemble: a shorter compile (docs/testing.md).
+    gradient = eqx.filter_jit(
+        eqx.filter_grad(peak), compiler_options=compile_options(jax.devices()[:1])
+    )
+    grads = gradient(model).control.levels
     for i in range(2):
         h = 1e-3  # the finite differences scatter by +-2.5e-4 relative for h in 1e-5..1e-3
         up = list(levels)

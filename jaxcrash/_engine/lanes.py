@@ -33,6 +33,17 @@ def compile_options(devices) -> dict | None:
     return SMALL_ENSEMBLE_CPU_OPTIONS if all(d.platform == "cpu" for d in devices) else None
 
 
+def small_ensemble_options(lanes: int, devices=None) -> dict | None:
+    """XLA options of a program run once on ensembles of `lanes` lanes (a one-scenario
+    gradient, say): `compile_options` up to `SMALL_ENSEMBLE` lanes, where the compile is most
+    of its time, else None (XLA's defaults). `devices`: where it runs (default: the first
+    local device). Not for a program called many times (an optimiser's step): there its
+    slightly slower runs add up."""
+    if lanes > SMALL_ENSEMBLE:
+        return None
+    return compile_options(jax.devices()[:1] if devices is None else devices)
+
+
 def model_axes(model):
     """vmap axes of the model's leaves: 0 for per-lane (N,) parameters, None for shared ones."""
     return jax.tree.map(lambda leaf: 0 if eqx.is_array(leaf) and leaf.ndim == 1 else None, model)

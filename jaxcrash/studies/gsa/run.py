@@ -42,6 +42,7 @@ import time
 
 import numpy as np
 
+from jaxcrash._engine.lanes import small_ensemble_options
 from jaxcrash._output import atomic_write_json, check_out_folder, versions
 from jaxcrash._units import KMH
 from jaxcrash.studies.gsa.config import GSAConfig
@@ -210,7 +211,10 @@ def _run_pass(
     )
     start = time.perf_counter()
     if key not in _COMPILED:
-        _COMPILED[key] = (jax.jit(fn).lower(*put(0)).compile(), settings)  # settings kept alive
+        # One round of a few lanes (a small study's gradient pass): the compile is most of it.
+        options = small_ensemble_options(block, devices) if rounds == 1 else None
+        lowered = jax.jit(fn).lower(*put(0))
+        _COMPILED[key] = (lowered.compile(options), settings)  # settings kept alive
         while len(_COMPILED) > COMPILED_SLOTS:
             _COMPILED.popitem(last=False)
     _COMPILED.move_to_end(key)

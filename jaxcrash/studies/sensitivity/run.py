@@ -13,10 +13,9 @@ the simulator in the tests.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import numpy as np
 
-from jaxcrash._engine.lanes import compile_options
+from jaxcrash._engine.lanes import small_ensemble_options
 from jaxcrash._engine.solve import DEFAULT_SETTINGS
 from jaxcrash.studies.metrics import metric_function
 
@@ -34,7 +33,7 @@ def sensitivity(model, speed, voltage, metric: str, settings=DEFAULT_SETTINGS) -
     # One program for the value and the gradient, compiled as the engine compiles a small
     # ensemble (`jaxcrash._engine.lanes.SMALL_ENSEMBLE_CPU_OPTIONS`: a shorter compile, the
     # bulk of a one-scenario gradient's time; the same arithmetic, rounding aside).
-    options = compile_options(jax.devices()[:1])
+    options = small_ensemble_options(int(np.size(speed)))
     value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(value_of), compiler_options=options)
     value, grads = value_and_grad(model)
     value = float(value)
