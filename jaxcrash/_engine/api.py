@@ -346,8 +346,9 @@ def peaks_and_crash_metrics(
     `crash_metrics`.
 
     The solve makes the steps of `peaks`, so its peaks are those of `peaks`; the metrics'
-    histories are read from the dense output inside those steps, so they cost little more
-    than a peak solve (throughput: `benchmarks/MONTECARLO.md`). The deceleration error
+    histories are read from the dense output inside those steps, which costs a model
+    evaluation at every grid time but no extra step (throughput against `peaks`:
+    `benchmarks/MONTECARLO.md`). The deceleration error
     control of `settings` applies, as in `peaks`, so the metrics differ from those of
     `crash_metrics` (which runs without it) to the solver's accuracy; for reverse-mode
     gradients use `peaks` and `crash_metrics` (see `jaxcrash._engine.solve.chunk_trajectory`).
