@@ -185,18 +185,19 @@ def _stats(solution: dfx.Solution, lanes: int) -> dict:
     }
 
 
-def _metric_saveat(ts, save):
-    """Save `save(t, y, args)` at the times `ts` (interpolated on the dense output, the steps
-    do not land on them) and the final state."""
+def _metric_saveat(ts):
+    """Save the rows of `metric_rows` at the times `ts` (interpolated on the dense output, the
+    steps do not land on them) and the final state."""
     return dfx.SaveAt(
-        subs=[dfx.SubSaveAt(ts=ts, fn=save), dfx.SubSaveAt(t1=True)], solver_state=True
+        subs=[dfx.SubSaveAt(ts=ts, fn=metric_rows), dfx.SubSaveAt(t1=True)], solver_state=True
     )
 
 
 def tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts=None):
     """The tracked ensemble solve of `jaxcrash._engine.solve.chunk_peaks` (`ts` None: only the
     end is saved) and `chunk_peaks_and_metric_rows` (the rows of `metric_rows` are also saved
-    at the times `ts`, read from the dense output: the steps are those of the peak solve):
+    at the times `ts`, which end at `t_end`, read from the dense output: the steps are those of
+    the peak solve):
     (saved rows (T, 4, N) or None, tracked maxima (Q, N), final states (state, N),
     status (N,), stats)."""
     lanes = speed.shape[0]
@@ -204,11 +205,7 @@ def tracked_solve(model, speed, voltage, t_end, settings, preenergised, ts=None)
     solver = PeakTracking(
         inner, observe=observe, invariant=energy, interpolation=settings.peak_interpolation
     )
-    if ts is None:
-        saveat = dfx.SaveAt(t1=True, solver_state=True)
-    else:
-        saveat = _metric_saveat(ts, metric_rows)
-        t_end = ts[-1]
+    saveat = dfx.SaveAt(t1=True, solver_state=True) if ts is None else _metric_saveat(ts)
     solution = _diffeqsolve(
         model, speed, voltage, t_end, settings, saveat, solver, preenergised, None
     )
@@ -233,7 +230,7 @@ def metric_rows_solve(model, speed, voltage, ts, settings, preenergised):
         voltage,
         ts[-1],
         settings,
-        _metric_saveat(ts, metric_rows),
+        _metric_saveat(ts),
         solver,
         preenergised,
         None,

@@ -118,7 +118,7 @@ def clip_deceleration(t, deceleration, window: float = CLIP_WINDOW_S, k=None) ->
     start is an end of the interval or where the two ends' values cross. Its error is second
     order in the spacing, where starts on the samples only are first order (on the default
     0.5 ms grid: 4e-4 relative against a 0.05 ms grid, against below 1e-4 for this one;
-    `docs/decisions/0011-crash-metrics-grid.md`)."""
+    `docs/decisions/0016-metrics-from-dense-output.md`)."""
     k = _concrete_window(t, window) if k is None else k
     d = deceleration
     n = d.shape[-1] - k - 1  # grid intervals a window's start can lie in

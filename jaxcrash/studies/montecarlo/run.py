@@ -5,8 +5,8 @@
   through each input's inverse CDF. They depend only on the config (and its seed): the same for
   every chunk size, device count and process count.
 - **Execution** (`run`): chunks of `chunk_size` samples go through the batch engine
-  (`peaks_and_crash_metrics`: one solve) in fixed ensembles of `ENSEMBLE` lanes, so every sample's
-  result is independent of the chunk size, the devices and the processes (chunk sizes are
+  (`peaks_and_crash_metrics`: one solve) in fixed ensembles of `ENSEMBLE` lanes, so every
+  sample's result is independent of the chunk size, the devices and the processes (chunk sizes are
   rounded to a multiple of `ENSEMBLE`). Each finished chunk is written atomically
   (`chunks/chunk-NNNNNN.parquet`, renamed into place). Failed lanes are kept with their
   `status` and counted.
